@@ -1,0 +1,45 @@
+//! The command line: subcommands, anyhow at the edge, exit codes (0 done, 1 a failed check,
+//! 2 bad input or an error).
+
+mod render;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "nbagent", version, about = "Never-ending behaviour cloning (NBAgent) on a rapier3d simulator")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Build a skill's scene and write PNGs of every camera (RGB, depth, segmentation).
+    Render(render::RenderArgs),
+}
+
+/// Parse the process arguments, run, and return the exit code.
+pub fn main() -> i32 {
+    crate::util::tune_allocator();
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { 2 } else { 0 };
+            let _ = e.print();
+            return code;
+        }
+    };
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            2
+        }
+    }
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<i32> {
+    match cli.command {
+        Command::Render(a) => render::run(a),
+    }
+}

@@ -1,0 +1,90 @@
+//! `nbagent render`: pictures of a scene from every camera.
+
+use crate::config::SimConfig;
+use crate::sim::scene;
+use crate::sim::{CameraRig, Frame, Renderer, World};
+use crate::viz;
+use anyhow::Context;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Debug)]
+pub struct RenderArgs {
+    /// Skill (scene) name, e.g. `tabletop`.
+    #[arg(long)]
+    pub skill: String,
+    /// Variation index of the skill.
+    #[arg(long, default_value_t = 0)]
+    pub variation: usize,
+    /// Episode seed: placement of the objects.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Simulator config (TOML); the built-in `configs/sim.toml` when absent.
+    #[arg(long)]
+    pub sim_config: Option<PathBuf>,
+    /// Physics steps to let the scene settle before the pictures are taken.
+    #[arg(long, default_value_t = 60)]
+    pub settle_steps: usize,
+    /// Only the front camera (skip the NeRF views).
+    #[arg(long)]
+    pub front_only: bool,
+}
+
+pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
+    let cfg = SimConfig::load(a.sim_config.as_deref())?;
+    let spec = scene::lookup(&a.skill)?;
+    let mut world = World::new(&cfg);
+    let mut rng = crate::util::rng_for(a.seed, &format!("scene/{}", spec.name));
+    spec.build_into(&mut world, &mut rng, a.variation, a.settle_steps)?;
+    let rig = CameraRig::from_config(&cfg.cameras);
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create output directory {}", a.out.display()))?;
+    let mut renderer = Renderer::new();
+    let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
+    let cams: Vec<_> = if a.front_only { vec![&rig.front] } else { rig.all().collect() };
+    let mut written = Vec::new();
+    for cam in &cams {
+        renderer.render(&world, cam, &mut frame);
+        let (w, h) = (frame.width, frame.height);
+        for (kind, rgb) in [
+            ("rgb", frame.rgb.clone()),
+            ("depth", viz::depth_to_rgb(&frame)),
+            ("seg", viz::seg_to_rgb(&frame)),
+        ] {
+            let path = a.out.join(format!("{}_{kind}.png", cam.name));
+            viz::write_png(&path, w, h, &rgb)?;
+            written.push(path);
+        }
+    }
+    let cameras: Vec<_> = cams
+        .iter()
+        .map(|c| {
+            serde_json::json!({
+                "name": c.name,
+                "width": c.intrinsics.width,
+                "height": c.intrinsics.height,
+                "K": c.intrinsics.matrix(),
+                "position": c.pose.translation.to_array(),
+                "rotation_xyzw": c.pose.rotation.to_array(),
+            })
+        })
+        .collect();
+    let meta = serde_json::json!({
+        "skill": spec.name,
+        "variation": a.variation,
+        "seed": a.seed,
+        "camera_convention": "OpenCV (x right, y down, z forward); pose is camera-to-world; depth is metric along z, 0 = no surface",
+        "cameras": cameras,
+        "segmentation": world.segmentation_names(),
+    });
+    let meta_path = a.out.join("scene.json");
+    crate::util::write_atomic(&meta_path, serde_json::to_string_pretty(&meta)?.as_bytes())
+        .with_context(|| format!("cannot write {}", meta_path.display()))?;
+    written.push(meta_path);
+    for p in &written {
+        println!("{}", p.display());
+    }
+    eprintln!("wrote {} files ({} cameras) to {}", written.len(), cams.len(), a.out.display());
+    Ok(0)
+}

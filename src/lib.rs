@@ -1,0 +1,10 @@
+//! nbagent: never-ending behaviour cloning (the NBAgent paper) on a simulator of its own.
+//!
+//! Modules follow `DESIGN.md`: `config` (TOML settings), `sim` (rapier3d world, floating
+//! gripper, keyframe executor, cameras), `cli` (the thin clap layer used by the binary).
+
+pub mod cli;
+pub mod config;
+pub mod sim;
+pub mod util;
+pub mod viz;

@@ -1,0 +1,195 @@
+//! The simulated world: rapier3d state, named parts with colours and segmentation ids,
+//! the table under the workspace and the floating gripper.
+
+use super::gripper::Gripper;
+use super::mesh::Mesh;
+use super::TABLE_TOP_Z;
+use crate::config::SimConfig;
+use rapier3d::prelude::*;
+
+/// Segmentation id of a part; 0 is "nothing" (background).
+pub type PartId = u16;
+
+/// A collider with a name (`object/part`), a colour and, unless it is a sensor, a mesh.
+#[derive(Debug, Clone)]
+pub struct Part {
+    pub name: String,
+    pub color: [u8; 3],
+    pub body: RigidBodyHandle,
+    pub collider: ColliderHandle,
+    /// Local-frame triangles; `None` for sensors and other invisible volumes.
+    pub mesh: Option<Mesh>,
+}
+
+pub struct World {
+    pub physics: PhysicsWorld,
+    /// Indexed by `PartId - 1`.
+    pub parts: Vec<Part>,
+    pub gripper: Gripper,
+    /// Bodies the gripper may attach on close (RLBench's registered graspables).
+    pub graspable: Vec<RigidBodyHandle>,
+    pub cfg: SimConfig,
+    pub table: RigidBodyHandle,
+    /// Physics steps taken since the world was built.
+    pub steps: u64,
+}
+
+/// Colours used by the scene itself.
+pub const TABLE_COLOR: [u8; 3] = [170, 130, 90];
+pub const FLOOR_COLOR: [u8; 3] = [95, 95, 105];
+
+impl World {
+    /// An empty scene: floor, table (top at `TABLE_TOP_Z`, covering the workspace) and the
+    /// gripper at its home pose above the table, pointing down.
+    pub fn new(cfg: &SimConfig) -> World {
+        let mut physics = PhysicsWorld::new();
+        physics.gravity = Vector::new(0.0, 0.0, -9.81);
+        physics.integration_parameters.dt = cfg.physics.dt;
+        physics.integration_parameters.num_solver_iterations = cfg.physics.solver_iterations;
+        let mut world = World {
+            physics,
+            parts: Vec::new(),
+            gripper: Gripper::placeholder(),
+            graspable: Vec::new(),
+            cfg: cfg.clone(),
+            table: RigidBodyHandle::invalid(),
+            steps: 0,
+        };
+        let ground = world.add_body(RigidBodyBuilder::fixed());
+        world.add_part(
+            ground,
+            "floor",
+            ColliderBuilder::cuboid(4.0, 4.0, 0.05).translation(Vector::new(0.0, 0.0, -0.05)),
+            FLOOR_COLOR,
+        );
+        let table = world.add_body(RigidBodyBuilder::fixed());
+        // top: 1.5 x 1.6 m, 4 cm thick, centred under the workspace
+        let (cx, cy, hx, hy, th) = (0.2, 0.0, 0.75, 0.8, 0.02);
+        world.add_part(
+            table,
+            "table/top",
+            ColliderBuilder::cuboid(hx, hy, th).translation(Vector::new(cx, cy, TABLE_TOP_Z - th)),
+            TABLE_COLOR,
+        );
+        let leg_h = (TABLE_TOP_Z - 2.0 * th) / 2.0;
+        for (i, (sx, sy)) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)].iter().enumerate() {
+            world.add_part(
+                table,
+                &format!("table/leg{i}"),
+                ColliderBuilder::cuboid(0.03, 0.03, leg_h).translation(Vector::new(
+                    cx + sx * (hx - 0.05),
+                    cy + sy * (hy - 0.05),
+                    leg_h,
+                )),
+                [120, 90, 60],
+            );
+        }
+        world.table = table;
+        world.gripper = Gripper::new(&mut world, Gripper::home_pose());
+        // The query pipeline's BVH is empty until the first step.
+        world.physics.step();
+        world
+    }
+
+    pub fn add_body(&mut self, body: impl Into<RigidBody>) -> RigidBodyHandle {
+        self.physics.insert_body(body)
+    }
+
+    /// Add a visible collider to `body`; returns its segmentation id.
+    pub fn add_part(
+        &mut self,
+        body: RigidBodyHandle,
+        name: &str,
+        collider: impl Into<Collider>,
+        color: [u8; 3],
+    ) -> PartId {
+        let mut collider: Collider = collider.into();
+        let id = (self.parts.len() + 1) as PartId;
+        collider.user_data = id as u128;
+        let mesh = Mesh::of_shape(collider.shape());
+        let handle = self.physics.insert_collider(collider, Some(body));
+        self.parts.push(Part { name: name.to_string(), color, body, collider: handle, mesh });
+        id
+    }
+
+    /// Add an invisible sensor volume to `body` (success regions, the grasp sensor).
+    pub fn add_sensor(
+        &mut self,
+        body: RigidBodyHandle,
+        name: &str,
+        collider: impl Into<Collider>,
+    ) -> ColliderHandle {
+        let mut collider: Collider = collider.into();
+        collider.set_sensor(true);
+        let id = (self.parts.len() + 1) as PartId;
+        collider.user_data = id as u128;
+        let handle = self.physics.insert_collider(collider, Some(body));
+        self.parts.push(Part { name: name.to_string(), color: [0, 0, 0], body, collider: handle, mesh: None });
+        handle
+    }
+
+    /// A dynamic rigid object made of one visible collider; registered as graspable when asked.
+    pub fn add_object(
+        &mut self,
+        name: &str,
+        pose: Pose,
+        collider: impl Into<Collider>,
+        color: [u8; 3],
+        graspable: bool,
+    ) -> RigidBodyHandle {
+        let body = self.add_body(RigidBodyBuilder::dynamic().pose(pose).can_sleep(true));
+        self.add_part(body, name, collider, color);
+        if graspable {
+            self.graspable.push(body);
+        }
+        body
+    }
+
+    pub fn part(&self, id: PartId) -> Option<&Part> {
+        (id as usize).checked_sub(1).and_then(|i| self.parts.get(i))
+    }
+
+    pub fn part_by_name(&self, name: &str) -> Option<(PartId, &Part)> {
+        self.parts.iter().enumerate().find(|(_, p)| p.name == name).map(|(i, p)| ((i + 1) as PartId, p))
+    }
+
+    /// The segmentation table: id -> `object/part` name (index 0 is the background).
+    pub fn segmentation_names(&self) -> Vec<String> {
+        std::iter::once("background".to_string()).chain(self.parts.iter().map(|p| p.name.clone())).collect()
+    }
+
+    pub fn body_pose(&self, body: RigidBodyHandle) -> Pose {
+        self.physics.bodies.get(body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY)
+    }
+
+    /// One physics step, with the gripper's kinematic target applied first and grasp slips
+    /// checked after.
+    pub fn step(&mut self) {
+        self.gripper.before_step(&mut self.physics);
+        self.physics.step();
+        self.steps += 1;
+        let slip = self.cfg.gripper.slip_distance;
+        self.gripper.after_step(&mut self.physics, slip);
+    }
+
+    /// Is any collider of `body` inside the sensor volume `sensor` (after the last step)?
+    pub fn detected(&self, sensor: ColliderHandle, body: RigidBodyHandle) -> bool {
+        self.physics.intersection_pairs_with(sensor).any(|(h1, c1, h2, c2, hit)| {
+            hit && ((h1 != sensor && c1.parent() == Some(body)) || (h2 != sensor && c2.parent() == Some(body)))
+        })
+    }
+
+    /// Every body's pose and velocity as raw bits, for determinism checks.
+    pub fn state_bits(&self) -> Vec<u32> {
+        let mut out = Vec::new();
+        for (_, b) in self.physics.bodies.iter() {
+            let p = b.position();
+            out.extend(p.translation.to_array().map(f32::to_bits));
+            out.extend(p.rotation.to_array().map(f32::to_bits));
+            out.extend(b.linvel().to_array().map(f32::to_bits));
+            out.extend(b.angvel().to_array().map(f32::to_bits));
+        }
+        out.push(self.gripper.opening.to_bits());
+        out
+    }
+}

@@ -1,0 +1,81 @@
+//! Small shared helpers: seeded RNG streams, allocator tuning, atomic file writes.
+
+use rand_chacha::rand_core::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use std::io::Write;
+use std::path::Path;
+
+/// A deterministic RNG stream for one component, derived from the root seed and a label
+/// (so adding a consumer of randomness elsewhere never shifts this stream).
+pub fn rng_for(seed: u64, label: &str) -> ChaCha8Rng {
+    // FNV-1a over the label, mixed with the seed by splitmix64: stable across platforms and
+    // releases, unlike std's hasher.
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in label.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    let mut z = seed ^ h.rotate_left(17);
+    z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^= z >> 31;
+    ChaCha8Rng::seed_from_u64(z)
+}
+
+/// Keep large freed buffers in the process instead of returning them to the OS on every
+/// `free` (glibc's default): tensor code and frame buffers otherwise pay page faults on
+/// every allocation (stack-notes: a transformer block went from 379 to 198 ms).
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    unsafe {
+        // M_TRIM_THRESHOLD = -1, M_MMAP_THRESHOLD = -3 (glibc malloc.h)
+        libc::mallopt(-1, 512 << 20);
+        libc::mallopt(-3, 256 << 20);
+    }
+}
+
+/// Write `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename.
+/// A reader never sees a half-written file, and an existing file is only replaced whole.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path).inspect_err(|_| {
+        let _ = std::fs::remove_file(&tmp);
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::Rng;
+
+    #[test]
+    fn rng_streams_are_stable_and_distinct() {
+        let a: u64 = rng_for(7, "scene").random();
+        let b: u64 = rng_for(7, "scene").random();
+        let c: u64 = rng_for(7, "noise").random();
+        let d: u64 = rng_for(8, "scene").random();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        assert_ne!(a, d);
+    }
+
+    #[test]
+    fn write_atomic_replaces_whole_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("x.bin");
+        write_atomic(&p, b"first").unwrap();
+        write_atomic(&p, b"second!").unwrap();
+        assert_eq!(std::fs::read(&p).unwrap(), b"second!");
+        let leftovers: Vec<_> = std::fs::read_dir(dir.path()).unwrap().collect();
+        assert_eq!(leftovers.len(), 1, "no temporary file left behind");
+    }
+}
