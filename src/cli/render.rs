@@ -1,7 +1,7 @@
 //! `nbagent render`: pictures of a scene from every camera.
 
 use crate::config::SimConfig;
-use crate::sim::scene;
+use crate::sim::{scene, tasks};
 use crate::sim::{CameraRig, Frame, Renderer, World};
 use crate::viz;
 use anyhow::Context;
@@ -27,22 +27,63 @@ pub struct RenderArgs {
     /// Physics steps to let the scene settle before the pictures are taken.
     #[arg(long, default_value_t = 60)]
     pub settle_steps: usize,
+    /// Render at this many pixels square instead of the config's camera size (for people:
+    /// the policy always sees the configured size).
+    #[arg(long)]
+    pub resolution: Option<usize>,
     /// Only the front camera (skip the NeRF views).
     #[arg(long)]
     pub front_only: bool,
 }
 
-pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
-    let cfg = SimConfig::load(a.sim_config.as_deref())?;
-    let spec = scene::lookup(&a.skill)?;
-    let mut world = World::new(&cfg);
+/// The scene of a skill (after its settle steps) or of a simulator-core scene.
+fn build_scene(
+    cfg: &SimConfig,
+    a: &RenderArgs,
+) -> anyhow::Result<(World, &'static str, Option<String>)> {
+    if let Ok(spec) = tasks::lookup(&a.skill) {
+        let mut ep = spec.episode(cfg, a.seed, a.variation)?;
+        for _ in 0..a.settle_steps.saturating_sub(tasks::SETTLE_STEPS) {
+            ep.world.step();
+            ep.task.step(&mut ep.world);
+        }
+        return Ok((ep.world, spec.name, Some(ep.instruction)));
+    }
+    let spec = scene::lookup(&a.skill).map_err(|_| scene::SceneError::UnknownSkill {
+        name: a.skill.clone(),
+        allowed: tasks::ALL
+            .iter()
+            .map(|s| s.name)
+            .chain(scene::SCENES.iter().map(|s| s.name))
+            .collect::<Vec<_>>()
+            .join(", "),
+    })?;
+    let mut world = World::new(cfg);
     let mut rng = crate::util::rng_for(a.seed, &format!("scene/{}", spec.name));
     spec.build_into(&mut world, &mut rng, a.variation, a.settle_steps)?;
+    Ok((world, spec.name, None))
+}
+
+pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
+    let mut cfg = SimConfig::load(a.sim_config.as_deref())?;
+    if let Some(r) = a.resolution {
+        if !(8..=2048).contains(&r) {
+            anyhow::bail!("--resolution {r} is not allowed: a value between 8 and 2048");
+        }
+        cfg.cameras.width = r;
+        cfg.cameras.height = r;
+    }
+    let (world, name, instruction) = build_scene(&cfg, &a)?;
     let rig = CameraRig::from_config(&cfg.cameras);
-    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create output directory {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create output directory {}", a.out.display()))?;
     let mut renderer = Renderer::new();
     let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
-    let cams: Vec<_> = if a.front_only { vec![&rig.front] } else { rig.all().collect() };
+    let cams: Vec<_> = if a.front_only {
+        vec![&rig.front]
+    } else {
+        rig.all().collect()
+    };
     let mut written = Vec::new();
     for cam in &cams {
         renderer.render(&world, cam, &mut frame);
@@ -71,7 +112,8 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
         })
         .collect();
     let meta = serde_json::json!({
-        "skill": spec.name,
+        "skill": name,
+        "instruction": instruction,
         "variation": a.variation,
         "seed": a.seed,
         "camera_convention": "OpenCV (x right, y down, z forward); pose is camera-to-world; depth is metric along z, 0 = no surface",
@@ -85,6 +127,11 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
     for p in &written {
         println!("{}", p.display());
     }
-    eprintln!("wrote {} files ({} cameras) to {}", written.len(), cams.len(), a.out.display());
+    eprintln!(
+        "wrote {} files ({} cameras) to {}",
+        written.len(),
+        cams.len(),
+        a.out.display()
+    );
     Ok(0)
 }

@@ -12,6 +12,7 @@ pub mod gripper;
 pub mod mesh;
 pub mod raster;
 pub mod scene;
+pub mod tasks;
 pub mod world;
 
 pub use camera::{Camera, CameraRig, Frame, Intrinsics};

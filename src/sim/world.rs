@@ -46,6 +46,11 @@ impl World {
         physics.gravity = Vector::new(0.0, 0.0, -9.81);
         physics.integration_parameters.dt = cfg.physics.dt;
         physics.integration_parameters.num_solver_iterations = cfg.physics.solver_iterations;
+        // rapier 0.36 generates contacts up to 2 cm apart by default, and they push: a gripper
+        // sliding past a handle 1.9 cm away dragged the door with it. 2 mm keeps contacts honest.
+        physics
+            .integration_parameters
+            .normalized_prediction_distance = 0.002;
         let mut world = World {
             physics,
             parts: Vec::new(),
@@ -72,7 +77,10 @@ impl World {
             TABLE_COLOR,
         );
         let leg_h = (TABLE_TOP_Z - 2.0 * th) / 2.0;
-        for (i, (sx, sy)) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)].iter().enumerate() {
+        for (i, (sx, sy)) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)]
+            .iter()
+            .enumerate()
+        {
             world.add_part(
                 table,
                 &format!("table/leg{i}"),
@@ -108,7 +116,13 @@ impl World {
         collider.user_data = id as u128;
         let mesh = Mesh::of_shape(collider.shape());
         let handle = self.physics.insert_collider(collider, Some(body));
-        self.parts.push(Part { name: name.to_string(), color, body, collider: handle, mesh });
+        self.parts.push(Part {
+            name: name.to_string(),
+            color,
+            body,
+            collider: handle,
+            mesh,
+        });
         id
     }
 
@@ -124,7 +138,13 @@ impl World {
         let id = (self.parts.len() + 1) as PartId;
         collider.user_data = id as u128;
         let handle = self.physics.insert_collider(collider, Some(body));
-        self.parts.push(Part { name: name.to_string(), color: [0, 0, 0], body, collider: handle, mesh: None });
+        self.parts.push(Part {
+            name: name.to_string(),
+            color: [0, 0, 0],
+            body,
+            collider: handle,
+            mesh: None,
+        });
         handle
     }
 
@@ -150,16 +170,26 @@ impl World {
     }
 
     pub fn part_by_name(&self, name: &str) -> Option<(PartId, &Part)> {
-        self.parts.iter().enumerate().find(|(_, p)| p.name == name).map(|(i, p)| ((i + 1) as PartId, p))
+        self.parts
+            .iter()
+            .enumerate()
+            .find(|(_, p)| p.name == name)
+            .map(|(i, p)| ((i + 1) as PartId, p))
     }
 
     /// The segmentation table: id -> `object/part` name (index 0 is the background).
     pub fn segmentation_names(&self) -> Vec<String> {
-        std::iter::once("background".to_string()).chain(self.parts.iter().map(|p| p.name.clone())).collect()
+        std::iter::once("background".to_string())
+            .chain(self.parts.iter().map(|p| p.name.clone()))
+            .collect()
     }
 
     pub fn body_pose(&self, body: RigidBodyHandle) -> Pose {
-        self.physics.bodies.get(body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY)
+        self.physics
+            .bodies
+            .get(body)
+            .map(|b| *b.position())
+            .unwrap_or(Pose::IDENTITY)
     }
 
     /// One physics step, with the gripper's kinematic target applied first and grasp slips
@@ -174,9 +204,12 @@ impl World {
 
     /// Is any collider of `body` inside the sensor volume `sensor` (after the last step)?
     pub fn detected(&self, sensor: ColliderHandle, body: RigidBodyHandle) -> bool {
-        self.physics.intersection_pairs_with(sensor).any(|(h1, c1, h2, c2, hit)| {
-            hit && ((h1 != sensor && c1.parent() == Some(body)) || (h2 != sensor && c2.parent() == Some(body)))
-        })
+        self.physics
+            .intersection_pairs_with(sensor)
+            .any(|(h1, c1, h2, c2, hit)| {
+                hit && ((h1 != sensor && c1.parent() == Some(body))
+                    || (h2 != sensor && c2.parent() == Some(body)))
+            })
     }
 
     /// Every body's pose and velocity as raw bits, for determinism checks.
