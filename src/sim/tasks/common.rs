@@ -182,3 +182,33 @@ mod tests {
         assert_eq!(t[1], "grip the top handle and pull the top drawer open");
     }
 }
+
+/// RLBench's `ConditionSet(order_matters=True)`: conditions must become true in order; the
+/// index is sticky, so the set stays met once the last one has been.
+#[derive(Debug, Clone, Default)]
+pub struct OrderedConditions {
+    next: usize,
+}
+
+impl OrderedConditions {
+    /// Advance with the current truth of each condition; true once all were met in order.
+    pub fn update(&mut self, now: &[bool]) -> bool {
+        while self.next < now.len() && now[self.next] {
+            self.next += 1;
+        }
+        self.next == now.len()
+    }
+}
+
+/// Heading of a body's local x axis in the world xy plane.
+pub fn yaw_of(rot: Rotation) -> f32 {
+    let x = rot * Vector::X;
+    x.y.atan2(x.x)
+}
+
+/// Height for the tool-centre point when grasping from above an object whose top and bottom
+/// are at `top` and `bottom`: 2 cm into it, but the finger tips (1 cm below the TCP) stay 2 mm
+/// above its bottom.
+pub fn grasp_height(top: f32, bottom: f32) -> f32 {
+    (top - 0.02).max(bottom + 0.012)
+}

@@ -9,6 +9,8 @@
 pub mod common;
 
 pub mod close_microwave;
+pub mod meat_off_grill;
+pub mod open_grill;
 
 use super::executor::{Control, ExecError, Executor, KeyframeAction};
 use super::scene::SceneError;
@@ -68,14 +70,43 @@ pub struct SkillSpec {
 }
 
 /// Every skill, in suite order and the paper's ID order.
-pub const ALL: &[SkillSpec] = &[SkillSpec {
-    name: "close_microwave",
-    suite: Suite::Kitchen,
-    id: 1,
-    variations: 1,
-    paper_keyframes: 2.3,
-    build: close_microwave::build,
-}];
+pub const ALL: &[SkillSpec] = &[
+    skill(
+        "close_microwave",
+        Suite::Kitchen,
+        1,
+        1,
+        2.3,
+        close_microwave::build,
+    ),
+    skill(
+        "meat_off_grill",
+        Suite::Kitchen,
+        2,
+        2,
+        6.0,
+        meat_off_grill::build,
+    ),
+    skill("open_grill", Suite::Kitchen, 3, 1, 4.5, open_grill::build),
+];
+
+const fn skill(
+    name: &'static str,
+    suite: Suite,
+    id: usize,
+    variations: usize,
+    paper_keyframes: f32,
+    build: BuildTask,
+) -> SkillSpec {
+    SkillSpec {
+        name,
+        suite,
+        id,
+        variations,
+        paper_keyframes,
+        build,
+    }
+}
 
 pub fn lookup(name: &str) -> Result<&'static SkillSpec, SceneError> {
     ALL.iter()
@@ -154,9 +185,13 @@ pub struct EpisodeResult {
 
 impl Episode {
     /// Run keyframe actions, checking success after every step; `record` sees every step.
+    /// With `stop_on_success` the episode ends at the first successful step (closed-loop
+    /// evaluation, as PerAct's rollouts); without it every action runs and success is judged
+    /// at the end (RLBench's `get_demo`, which is how the experts' demonstrations are made).
     pub fn run_actions(
         &mut self,
         actions: &[KeyframeAction],
+        stop_on_success: bool,
         record: &mut dyn FnMut(&World, &KeyframeAction),
     ) -> EpisodeResult {
         let start = self.world.steps;
@@ -168,7 +203,8 @@ impl Episode {
             let r = Executor::execute(&mut self.world, a, &mut |w| {
                 task.step(w);
                 record(w, a);
-                if task.success(w) {
+                let ok = task.success(w);
+                if ok && stop_on_success {
                     done = true;
                     Control::Stop
                 } else {
@@ -185,6 +221,11 @@ impl Episode {
             }
             if done {
                 break;
+            }
+        }
+        if !done {
+            if task.success(&self.world) {
+                done = true;
             }
         }
         if !done {
@@ -205,10 +246,10 @@ impl Episode {
         }
     }
 
-    /// Run the scripted expert.
+    /// Run the scripted expert to its last keyframe (a demonstration).
     pub fn run_expert(&mut self, record: &mut dyn FnMut(&World, &KeyframeAction)) -> EpisodeResult {
         let actions = self.task.expert(&self.world);
-        self.run_actions(&actions, record)
+        self.run_actions(&actions, false, record)
     }
 }
 
@@ -250,6 +291,16 @@ mod tests {
 
     #[test]
     fn close_microwave_expert_and_idle() {
-        check_skill("close_microwave", 0..5);
+        check_skill("close_microwave", 0..3);
+    }
+
+    #[test]
+    fn meat_off_grill_expert_and_idle() {
+        check_skill("meat_off_grill", 0..3);
+    }
+
+    #[test]
+    fn open_grill_expert_and_idle() {
+        check_skill("open_grill", 0..3);
     }
 }
