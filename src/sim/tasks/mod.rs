@@ -276,7 +276,7 @@ mod tests {
                 kf += r.keyframes;
                 let mut idle = spec.episode(&cfg, seed, v).unwrap();
                 assert!(
-                    !idle.run_actions(&[], &mut |_, _| {}).success,
+                    !idle.run_actions(&[], true, &mut |_, _| {}).success,
                     "{name} v{v} seed {seed}: succeeds doing nothing"
                 );
             }
