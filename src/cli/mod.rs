@@ -1,6 +1,7 @@
 //! The command line: subcommands, anyhow at the edge, exit codes (0 done, 1 a failed check,
 //! 2 bad input or an error).
 
+mod demos;
 mod render;
 
 use clap::{Parser, Subcommand};
@@ -20,6 +21,8 @@ pub struct Cli {
 pub enum Command {
     /// Build a skill's scene and write PNGs of every camera (RGB, depth, segmentation).
     Render(render::RenderArgs),
+    /// Run the scripted experts: record episodes, or `--check` their success per variation.
+    Demos(demos::DemosArgs),
 }
 
 /// Parse the process arguments, run, and return the exit code.
@@ -45,5 +48,6 @@ pub fn main() -> i32 {
 pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Render(a) => render::run(a),
+        Command::Demos(a) => demos::run(a),
     }
 }

@@ -11,6 +11,9 @@ pub mod common;
 pub mod close_microwave;
 pub mod meat_off_grill;
 pub mod open_grill;
+pub mod open_wine_bottle;
+pub mod pick_up_cup;
+pub mod turn_tap;
 
 use super::executor::{Control, ExecError, Executor, KeyframeAction};
 use super::scene::SceneError;
@@ -88,6 +91,23 @@ pub const ALL: &[SkillSpec] = &[
         meat_off_grill::build,
     ),
     skill("open_grill", Suite::Kitchen, 3, 1, 4.5, open_grill::build),
+    skill(
+        "open_wine_bottle",
+        Suite::Kitchen,
+        4,
+        1,
+        3.3,
+        open_wine_bottle::build,
+    ),
+    skill(
+        "pick_up_cup",
+        Suite::Kitchen,
+        5,
+        20,
+        3.8,
+        pick_up_cup::build,
+    ),
+    skill("turn_tap", Suite::Kitchen, 6, 2, 3.0, turn_tap::build),
 ];
 
 const fn skill(
@@ -302,5 +322,20 @@ mod tests {
     #[test]
     fn open_grill_expert_and_idle() {
         check_skill("open_grill", 0..3);
+    }
+
+    #[test]
+    fn open_wine_bottle_expert_and_idle() {
+        check_skill("open_wine_bottle", 0..3);
+    }
+
+    #[test]
+    fn pick_up_cup_expert_and_idle() {
+        check_skill("pick_up_cup", 0..1);
+    }
+
+    #[test]
+    fn turn_tap_expert_and_idle() {
+        check_skill("turn_tap", 0..3);
     }
 }

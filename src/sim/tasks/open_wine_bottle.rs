@@ -1,0 +1,145 @@
+//! open_wine_bottle (Kitchen 4): the cap turns on a revolute joint about the bottle's axis; once
+//! it has turned past 150 degrees it comes free (RLBench re-parents it in `step()`), and success
+//! is the cap out of the `cap_detector` volume at the neck. Expert: above the cap, grasp it,
+//! twist 170 degrees, lift 10 cm.
+//!
+//! Difference from RLBench: there the cap is not a registered graspable and the real gripper's
+//! friction turns it; our gripper holds only graspables, so the cap is registered.
+
+use super::common::{at, place_base, top_down};
+use super::Task;
+use crate::sim::executor::KeyframeAction;
+use crate::sim::world::World;
+use crate::sim::{Pose, Rotation, Vector};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+
+const TEMPLATES: [&str; 3] = [
+    "open wine bottle",
+    "screw open the wine bottle",
+    "unscrew the bottle cap then remove it from the wine bottle",
+];
+const BODY_R: f32 = 0.035;
+const BODY_H: f32 = 0.2;
+const NECK_R: f32 = 0.014;
+const NECK_H: f32 = 0.08;
+const CAP_R: f32 = 0.018;
+const CAP_H: f32 = 0.035;
+const RELEASE_TURN: f32 = 150.0f32 * std::f32::consts::PI / 180.0;
+
+pub struct OpenWineBottle {
+    bottle: RigidBodyHandle,
+    cap: RigidBodyHandle,
+    joint: Option<ImpulseJointHandle>,
+    detector: ColliderHandle,
+    yaw: f32,
+}
+
+fn upright(h: f32, r: f32, z: f32) -> ColliderBuilder {
+    ColliderBuilder::cylinder(h / 2.0, r)
+        .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
+        .translation(Vector::new(0.0, 0.0, z))
+}
+
+pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<dyn Task> {
+    let base = place_base(rng, (0.0, 0.35), (-0.25, 0.25), 0.0);
+    let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
+    let bottle = world.add_body(RigidBodyBuilder::dynamic().pose(base).can_sleep(false));
+    world.add_part(
+        bottle,
+        "wine_bottle/body",
+        upright(BODY_H, BODY_R, BODY_H / 2.0)
+            .density(2500.0)
+            .friction(1.0),
+        [30, 90, 40],
+    );
+    world.add_part(
+        bottle,
+        "wine_bottle/neck",
+        upright(NECK_H, NECK_R, BODY_H + NECK_H / 2.0).density(2500.0),
+        [30, 90, 40],
+    );
+    let top = BODY_H + NECK_H;
+    let cap_pose =
+        base * Pose::from_parts(Vector::new(0.0, 0.0, top), Rotation::from_rotation_z(yaw));
+    let cap = world.add_body(
+        RigidBodyBuilder::dynamic()
+            .pose(cap_pose)
+            .can_sleep(false)
+            .angular_damping(1.0),
+    );
+    world.add_part(
+        cap,
+        "wine_bottle/cap",
+        upright(CAP_H, CAP_R, CAP_H / 2.0 - 0.005).density(800.0),
+        [150, 30, 40],
+    );
+    world.graspable.push(cap);
+    let joint = RevoluteJointBuilder::new(Vector::Z)
+        .local_anchor1(Vector::new(0.0, 0.0, top))
+        .local_anchor2(Vector::ZERO)
+        .contacts_enabled(false);
+    let joint = world.physics.insert_impulse_joint(bottle, cap, joint);
+    let det_body = world.add_body(RigidBodyBuilder::fixed().pose(base));
+    let detector = world.add_sensor(
+        det_body,
+        "wine_bottle/cap_detector",
+        upright(0.05, 0.03, top + 0.01),
+    );
+    let _ = at;
+    Box::new(OpenWineBottle {
+        bottle,
+        cap,
+        joint: Some(joint),
+        detector,
+        yaw,
+    })
+}
+
+impl OpenWineBottle {
+    fn turn(&self, world: &World) -> f32 {
+        super::common::revolute_angle(world, self.bottle, self.cap, Vector::Z) - self.yaw_offset()
+    }
+    fn yaw_offset(&self) -> f32 {
+        self.yaw
+    }
+}
+
+impl Task for OpenWineBottle {
+    fn instructions(&self) -> Vec<String> {
+        TEMPLATES.iter().map(|s| s.to_string()).collect()
+    }
+
+    fn step(&mut self, world: &mut World) {
+        if let Some(j) = self.joint {
+            let mut t = self.turn(world);
+            if t > std::f32::consts::PI {
+                t -= 2.0 * std::f32::consts::PI;
+            } else if t < -std::f32::consts::PI {
+                t += 2.0 * std::f32::consts::PI;
+            }
+            if t.abs() > RELEASE_TURN {
+                world.physics.remove_impulse_joint(j);
+                self.joint = None;
+            }
+        }
+    }
+
+    fn success(&mut self, world: &World) -> bool {
+        !world.detected(self.detector, self.cap)
+    }
+
+    fn expert(&self, world: &World) -> Vec<KeyframeAction> {
+        let c = world.body_pose(self.cap);
+        let p = c.translation + Vector::new(0.0, 0.0, CAP_H / 2.0 - 0.005);
+        let rot = top_down(self.yaw);
+        let twisted = Rotation::from_rotation_z(170.0f32.to_radians()) * rot;
+        vec![
+            KeyframeAction::new(p + Vector::new(0.0, 0.0, 0.1), rot, true, false),
+            KeyframeAction::new(p, rot, false, false),
+            KeyframeAction::new(p, twisted, false, true),
+            KeyframeAction::new(p + Vector::new(0.0, 0.0, 0.1), twisted, false, true),
+        ]
+    }
+}

@@ -1,0 +1,110 @@
+//! turn_tap (Kitchen 6): two tap handles on vertical revolute joints; success when the named
+//! one has turned more than 1.57 rad (RLBench `JointCondition(left_joint|right_joint, 1.57)`).
+//! Variations: left, right. Expert: above the handle, grasp it, turn 100 degrees.
+
+use super::common::{at, fill, fixed_boxes, place_base, revolute_angle, top_down, yaw_of};
+use super::Task;
+use crate::sim::executor::KeyframeAction;
+use crate::sim::world::World;
+use crate::sim::{Pose, Rotation, Vector};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::prelude::*;
+
+const TEMPLATES: [&str; 3] = [
+    "turn %s tap",
+    "rotate the %s tap",
+    "grasp the %s tap and turn it",
+];
+pub const SIDES: [&str; 2] = ["left", "right"];
+const HANDLE_Z: f32 = 0.1;
+const SUCCESS_TURN: f32 = 1.57;
+
+pub struct TurnTap {
+    body: RigidBodyHandle,
+    handle: RigidBodyHandle,
+    side: &'static str,
+}
+
+pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<dyn Task> {
+    let base = place_base(rng, (0.05, 0.35), (-0.2, 0.2), std::f32::consts::FRAC_PI_4);
+    let body = fixed_boxes(
+        world,
+        "tap",
+        base,
+        &[
+            ("base", [0.05, 0.16, 0.01], [0.0, 0.0, 0.01]),
+            ("column", [0.02, 0.02, 0.06], [-0.02, 0.0, 0.07]),
+        ],
+        [200, 200, 210],
+    );
+    world.add_part(
+        body,
+        "tap/spout",
+        ColliderBuilder::cuboid(0.06, 0.012, 0.012).translation(Vector::new(0.03, 0.0, 0.13)),
+        [200, 200, 210],
+    );
+    let mut handles = Vec::new();
+    // seen from the camera (+x), "left" is -y
+    for (i, y) in [-0.1f32, 0.1].iter().enumerate() {
+        let anchor = Vector::new(0.0, *y, HANDLE_Z);
+        world.add_part(
+            body,
+            &format!("tap/{}_stem", SIDES[i]),
+            ColliderBuilder::cylinder(0.045, 0.01)
+                .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
+                .translation(Vector::new(0.0, *y, 0.055)),
+            [200, 200, 210],
+        );
+        let h = world.add_body(
+            RigidBodyBuilder::dynamic()
+                .pose(base * Pose::from_translation(anchor))
+                .angular_damping(3.0)
+                .can_sleep(false),
+        );
+        world.add_part(
+            h,
+            &format!("tap/{}_handle", SIDES[i]),
+            ColliderBuilder::cuboid(0.045, 0.01, 0.012)
+                .translation(Vector::new(0.0, 0.0, 0.012))
+                .density(500.0),
+            if i == 0 { [60, 90, 200] } else { [200, 60, 60] },
+        );
+        world.graspable.push(h);
+        let joint = RevoluteJointBuilder::new(Vector::Z)
+            .local_anchor1(anchor)
+            .local_anchor2(Vector::ZERO)
+            .limits([-0.2, std::f32::consts::PI])
+            .contacts_enabled(false);
+        world.physics.insert_impulse_joint(body, h, joint);
+        handles.push(h);
+    }
+    let _ = (at, Rotation::IDENTITY);
+    Box::new(TurnTap {
+        body,
+        handle: handles[variation],
+        side: SIDES[variation],
+    })
+}
+
+impl Task for TurnTap {
+    fn instructions(&self) -> Vec<String> {
+        fill(&TEMPLATES, self.side)
+    }
+
+    fn success(&mut self, world: &World) -> bool {
+        revolute_angle(world, self.body, self.handle, Vector::Z).abs() > SUCCESS_TURN
+    }
+
+    fn expert(&self, world: &World) -> Vec<KeyframeAction> {
+        let h = world.body_pose(self.handle);
+        let p = h.translation + Vector::new(0.0, 0.0, 0.012);
+        // fingers close across the lever (its local y)
+        let rot = top_down(yaw_of(h.rotation));
+        let turned = Rotation::from_rotation_z(100.0f32.to_radians()) * rot;
+        vec![
+            KeyframeAction::new(p + Vector::new(0.0, 0.0, 0.1), rot, true, false),
+            KeyframeAction::new(p, rot, false, false),
+            KeyframeAction::new(p, turned, false, true),
+        ]
+    }
+}
