@@ -389,27 +389,50 @@ fn blocked_straight_path_lifts_over_the_wall() {
         (p - Vector::new(0.4, 0.0, z)).length() < 1e-4,
         "reached the target: {p:?}"
     );
-    // with ignore_collisions the straight path is taken, and the wall is hit
-    let mut hit = false;
-    Executor::execute(
+    // ignore_collisions = 1 goes straight through contact, but not through fixed geometry
+    let err = Executor::execute(
         &mut world,
         &KeyframeAction::new(Vector::new(0.1, 0.0, z), top_down(0.0), true, true),
-        &mut |w: &mut World| {
-            let c = &w.physics.colliders[palm];
-            let wc = &w.physics.colliders[wall_collider];
-            hit |= rapier3d::parry::query::intersection_test(
-                c.position(),
-                c.shape(),
-                wc.position(),
-                wc.shape(),
-            )
-            .map(|i| i.intersecting)
-            .unwrap_or(false);
-            Control::Continue
-        },
+        &mut |_| Control::Continue,
     )
-    .unwrap();
-    assert!(hit, "ignore_collisions = 1 goes straight through");
+    .unwrap_err();
+    assert!(
+        matches!(&err, ExecError::Blocked { obstacle, .. } if obstacle == "wall"),
+        "{err}"
+    );
+}
+
+#[test]
+fn ignore_collisions_pushes_movable_objects_aside() {
+    let cfg = SimConfig::default_preset();
+    let mut world = World::new(&cfg);
+    let half = Vector::new(0.03, 0.03, 0.03);
+    let b = add_box(
+        &mut world,
+        "crate",
+        Vector::new(0.3, 0.0, TABLE_TOP_Z + half.z),
+        half,
+        false,
+    );
+    let z = TABLE_TOP_Z + 0.04;
+    run(
+        &mut world,
+        KeyframeAction::new(Vector::new(0.15, 0.0, z), top_down(0.0), false, false),
+    );
+    let before = world.body_pose(b).translation;
+    // straight through the box's place: the planner would lift over it, ignore_collisions pushes it
+    run(
+        &mut world,
+        KeyframeAction::new(Vector::new(0.45, 0.0, z), top_down(0.0), false, true),
+    );
+    for _ in 0..60 {
+        world.step();
+    }
+    let after = world.body_pose(b).translation;
+    assert!(
+        after.x > before.x + 0.1,
+        "box pushed along: {before:?} -> {after:?}"
+    );
 }
 
 #[test]

@@ -24,6 +24,10 @@ pub struct DemosArgs {
     /// Measure the expert over `--seeds` seeds of every variation and print the table.
     #[arg(long)]
     pub check: bool,
+    /// Policy for `--check`: expert, idle (does nothing) or random (25 random keyframes,
+    /// an episode's limit); idle and random are the controls that success is not trivial.
+    #[arg(long, default_value = "expert")]
+    pub policy: String,
     /// Seeds per variation for `--check`.
     #[arg(long, default_value_t = 100)]
     pub seeds: u64,
@@ -109,9 +113,47 @@ fn expert_episode(
     v: usize,
     seed: u64,
 ) -> (EpisodeResult, String) {
+    policy_episode(spec, cfg, v, seed, Policy::Expert)
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Policy {
+    Expert,
+    Idle,
+    Random,
+}
+
+impl Policy {
+    pub fn parse(s: &str) -> anyhow::Result<Policy> {
+        match s {
+            "expert" => Ok(Policy::Expert),
+            "idle" => Ok(Policy::Idle),
+            "random" => Ok(Policy::Random),
+            other => bail!("unknown policy `{other}`; allowed: expert, idle, random"),
+        }
+    }
+}
+
+fn policy_episode(
+    spec: &'static SkillSpec,
+    cfg: &SimConfig,
+    v: usize,
+    seed: u64,
+    policy: Policy,
+) -> (EpisodeResult, String) {
     match spec.episode(cfg, seed, v) {
         Ok(mut ep) => {
-            let r = ep.run_expert(&mut |_, _| {});
+            let r = match policy {
+                Policy::Expert => ep.run_expert(&mut |_, _| {}),
+                Policy::Idle => ep.run_actions(&[], true, &mut |_, _| {}),
+                Policy::Random => {
+                    let mut rng =
+                        crate::util::rng_for(seed, &format!("random-policy/{}/{v}", spec.name));
+                    let acts = tasks::Episode::random_actions(&mut rng, 25);
+                    // a rollout as RLBench's: success or a refused action ends the episode
+                    ep.run_actions(&acts, true, &mut |_, _| {})
+                }
+            };
             (r, ep.instruction)
         }
         Err(e) => (
@@ -145,8 +187,18 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
             }
         }
         let t0 = std::time::Instant::now();
-        let results = run_parallel(jobs.clone(), threads, &cfg, expert_episode);
-        println!("| skill | variation | expert success | mean keyframes (paper) | failures (seed: reason) |");
+        let policy = Policy::parse(&a.policy)?;
+        let f: fn(&'static SkillSpec, &SimConfig, usize, u64) -> (EpisodeResult, String) =
+            match policy {
+                Policy::Expert => expert_episode,
+                Policy::Idle => |s, c, v, seed| policy_episode(s, c, v, seed, Policy::Idle),
+                Policy::Random => |s, c, v, seed| policy_episode(s, c, v, seed, Policy::Random),
+            };
+        let results = run_parallel(jobs.clone(), threads, &cfg, f);
+        println!(
+            "| skill | variation | {} success | mean keyframes (paper) | failures (seed: reason) |",
+            a.policy
+        );
         println!("|---|---|---|---|---|");
         let mut all_ok = true;
         let mut i = 0;
@@ -161,7 +213,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
                 let fails: Vec<String> = chunk
                     .iter()
                     .zip(seeds)
-                    .filter(|((r, _), _)| !r.success)
+                    .filter(|((r, _), _)| !r.success && policy == Policy::Expert)
                     .take(5)
                     .map(|((r, _), j)| {
                         format!(
@@ -175,7 +227,12 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
                     })
                     .collect();
                 let pct = 100.0 * ok as f32 / chunk.len().max(1) as f32;
-                all_ok &= pct >= 98.0;
+                // the bar: experts succeed in at least 98%; idle and random in about none
+                all_ok &= if policy == Policy::Expert {
+                    pct >= 98.0
+                } else {
+                    pct <= 5.0
+                };
                 println!(
                     "| {} | {v} | {ok}/{} ({pct:.0}%) | {kf:.1} ({:.1}) | {} |",
                     s.name,

@@ -31,6 +31,9 @@ pub struct RenderArgs {
     /// the policy always sees the configured size).
     #[arg(long)]
     pub resolution: Option<usize>,
+    /// Run the skill's scripted expert first, and picture the scene where it ends.
+    #[arg(long)]
+    pub after_expert: bool,
     /// Only the front camera (skip the NeRF views).
     #[arg(long)]
     pub front_only: bool,
@@ -47,7 +50,22 @@ fn build_scene(
             ep.world.step();
             ep.task.step(&mut ep.world);
         }
+        if a.after_expert {
+            let r = ep.run_expert(&mut |_, _| {});
+            eprintln!(
+                "expert: {} after {} keyframes{}",
+                if r.success { "success" } else { "failure" },
+                r.keyframes,
+                r.error.map(|e| format!(" ({e})")).unwrap_or_default()
+            );
+        }
         return Ok((ep.world, spec.name, Some(ep.instruction)));
+    }
+    if a.after_expert {
+        anyhow::bail!(
+            "--after-expert needs a skill; `{}` is a scene without an expert",
+            a.skill
+        );
     }
     let spec = scene::lookup(&a.skill).map_err(|_| scene::SceneError::UnknownSkill {
         name: a.skill.clone(),

@@ -120,7 +120,17 @@ fn plan(
     ignore_collisions: bool,
 ) -> Result<Vec<Pose>, ExecError> {
     if ignore_collisions {
-        return Ok(vec![to]);
+        // Straight through contact with movable things (doors, buttons, objects), but never
+        // through fixed geometry: a real arm is stopped by a table or a wall, while our
+        // kinematic palm would pass through it.
+        let checker = PathChecker::new(world, &from).fixed_only();
+        return match checker.first_hit(&from, &to) {
+            None => Ok(vec![to]),
+            Some((obstacle, at)) => Err(ExecError::Blocked {
+                obstacle,
+                at: at.to_array(),
+            }),
+        };
     }
     let checker = PathChecker::new(world, &from);
     let blocked = match checker.first_hit(&from, &to) {
@@ -160,6 +170,8 @@ struct PathChecker<'a> {
     /// Colliders already touching at the start: a path may move away from them.
     start_contacts: Vec<ColliderHandle>,
     excluded_bodies: Vec<RigidBodyHandle>,
+    /// Only fixed bodies count as obstacles.
+    fixed_only: bool,
 }
 
 impl<'a> PathChecker<'a> {
@@ -202,13 +214,24 @@ impl<'a> PathChecker<'a> {
             moving,
             start_contacts: Vec::new(),
             excluded_bodies,
+            fixed_only: false,
         };
         checker.start_contacts = checker.hits_at(from).into_iter().collect();
         checker
     }
 
+    fn fixed_only(mut self) -> Self {
+        self.fixed_only = true;
+        self
+    }
+
     fn hits_at(&self, pose: &Pose) -> Vec<ColliderHandle> {
-        let mut filter = QueryFilter::default().exclude_sensors();
+        let mut filter = if self.fixed_only {
+            QueryFilter::only_fixed()
+        } else {
+            QueryFilter::default()
+        }
+        .exclude_sensors();
         let excluded = &self.excluded_bodies;
         let pred =
             |_h: ColliderHandle, c: &Collider| c.parent().is_none_or(|p| !excluded.contains(&p));

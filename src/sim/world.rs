@@ -157,7 +157,7 @@ impl World {
         color: [u8; 3],
         graspable: bool,
     ) -> RigidBodyHandle {
-        let body = self.add_body(RigidBodyBuilder::dynamic().pose(pose).can_sleep(true));
+        let body = self.add_body(RigidBodyBuilder::dynamic().pose(pose));
         self.add_part(body, name, collider, color);
         if graspable {
             self.graspable.push(body);
@@ -195,6 +195,7 @@ impl World {
     /// One physics step, with the gripper's kinematic target applied first and grasp slips
     /// checked after.
     pub fn step(&mut self) {
+        self.wake_near_gripper();
         self.gripper.before_step(&mut self.physics);
         self.physics.step();
         self.steps += 1;
@@ -202,14 +203,72 @@ impl World {
         self.gripper.after_step(&mut self.physics, slip);
     }
 
-    /// Is any collider of `body` inside the sensor volume `sensor` (after the last step)?
+    /// rapier does not wake a sleeping body when a position-based kinematic body moves into
+    /// it (the gripper then passed through resting objects): wake what the gripper may reach.
+    fn wake_near_gripper(&mut self) {
+        let Some(body) = self.physics.bodies.get(self.gripper.body) else {
+            return;
+        };
+        let mut aabb: Option<rapier3d::parry::bounding_volume::Aabb> = None;
+        for &ch in body.colliders() {
+            if let Some(c) = self.physics.colliders.get(ch) {
+                let a = c.compute_aabb();
+                aabb = Some(match aabb {
+                    Some(b) => b.merged(&a),
+                    None => a,
+                });
+            }
+        }
+        let Some(aabb) = aabb else { return };
+        // the palm's next pose may be a few centimetres away
+        let aabb = aabb.loosened(0.05);
+        let mut sleeping = Vec::new();
+        for (_, c) in self
+            .physics
+            .query_pipeline()
+            .intersect_aabb_conservative(aabb)
+        {
+            if let Some(b) = c.parent() {
+                if self
+                    .physics
+                    .bodies
+                    .get(b)
+                    .is_some_and(|rb| rb.is_dynamic() && rb.is_sleeping())
+                {
+                    sleeping.push(b);
+                }
+            }
+        }
+        for b in sleeping {
+            self.physics.wake_up(b, true);
+        }
+    }
+
+    /// Does any collider of `body` overlap the sensor volume `sensor` (RLBench's proximity
+    /// sensor `is_detected`)? Tested geometrically on the current poses, not through the
+    /// narrow phase's pair list, which skips pairs between bodies joined with contacts off
+    /// (a cap detector riding on its bottle never saw the cap).
     pub fn detected(&self, sensor: ColliderHandle, body: RigidBodyHandle) -> bool {
-        self.physics
-            .intersection_pairs_with(sensor)
-            .any(|(h1, c1, h2, c2, hit)| {
-                hit && ((h1 != sensor && c1.parent() == Some(body))
-                    || (h2 != sensor && c2.parent() == Some(body)))
-            })
+        let (Some(s), Some(b)) = (
+            self.physics.colliders.get(sensor),
+            self.physics.bodies.get(body),
+        ) else {
+            return false;
+        };
+        b.colliders().iter().any(|&ch| {
+            ch != sensor
+                && self.physics.colliders.get(ch).is_some_and(|c| {
+                    !c.is_sensor()
+                        && rapier3d::parry::query::intersection_test(
+                            s.position(),
+                            s.shape(),
+                            c.position(),
+                            c.shape(),
+                        )
+                        .map(|i| i.intersecting)
+                        .unwrap_or(false)
+                })
+        })
     }
 
     /// Every body's pose and velocity as raw bits, for determinism checks.

@@ -74,11 +74,14 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         )),
         [150, 150, 150],
     );
-    let joint = RevoluteJointBuilder::new(-Vector::Z)
-        .local_anchor1(hinge)
-        .local_anchor2(Vector::ZERO)
-        .limits([0.0, 110.0f32.to_radians()])
-        .contacts_enabled(false);
+    let joint = super::common::revolute_with_friction(
+        RevoluteJointBuilder::new(-Vector::Z)
+            .local_anchor1(hinge)
+            .local_anchor2(Vector::ZERO)
+            .limits([0.0, 110.0f32.to_radians()])
+            .contacts_enabled(false),
+        2.0,
+    );
     world.physics.insert_impulse_joint(body, door, joint);
     let start_angle = OPEN_ANGLE;
     Box::new(CloseMicrowave {

@@ -212,3 +212,18 @@ pub fn yaw_of(rot: Rotation) -> f32 {
 pub fn grasp_height(top: f32, bottom: f32) -> f32 {
     (top - 0.02).max(bottom + 0.012)
 }
+
+/// Joint friction: a velocity motor towards rest whose torque (or force) is capped, so a joint
+/// holds still under small loads and turns only while something pushes it (real hinges and
+/// screw caps do; a free joint keeps spinning after a brush and makes success too easy).
+pub fn revolute_with_friction(b: RevoluteJointBuilder, max_torque: f32) -> RevoluteJointBuilder {
+    b.motor_model(MotorModel::ForceBased)
+        .motor_velocity(0.0, 50.0)
+        .motor_max_force(max_torque)
+}
+
+pub fn prismatic_with_friction(b: PrismaticJointBuilder, max_force: f32) -> PrismaticJointBuilder {
+    b.motor_model(MotorModel::ForceBased)
+        .motor_velocity(0.0, 200.0)
+        .motor_max_force(max_force)
+}

@@ -13,6 +13,10 @@ pub mod meat_off_grill;
 pub mod open_grill;
 pub mod open_wine_bottle;
 pub mod pick_up_cup;
+pub mod place_wine;
+pub mod put_knife;
+pub mod stack_wine;
+pub mod take_plate;
 pub mod turn_tap;
 
 use super::executor::{Control, ExecError, Executor, KeyframeAction};
@@ -108,6 +112,31 @@ pub const ALL: &[SkillSpec] = &[
         pick_up_cup::build,
     ),
     skill("turn_tap", Suite::Kitchen, 6, 2, 3.0, turn_tap::build),
+    skill(
+        "place_wine_at_rack_location",
+        Suite::Kitchen,
+        7,
+        3,
+        6.1,
+        place_wine::build,
+    ),
+    skill(
+        "put_knife_on_chopping_board",
+        Suite::Kitchen,
+        8,
+        1,
+        5.1,
+        put_knife::build,
+    ),
+    skill("stack_wine", Suite::Kitchen, 9, 1, 7.4, stack_wine::build),
+    skill(
+        "take_plate_off_colored_dish_rack",
+        Suite::Kitchen,
+        10,
+        3,
+        6.3,
+        take_plate::build,
+    ),
 ];
 
 const fn skill(
@@ -266,6 +295,28 @@ impl Episode {
         }
     }
 
+    /// A random policy: `n` keyframes uniform over the workspace, random rotations, gripper
+    /// and collision flags (the control that the success tests are not trivially true).
+    pub fn random_actions(rng: &mut ChaCha8Rng, n: usize) -> Vec<KeyframeAction> {
+        use super::{Rotation, Vector, WORKSPACE_MAX, WORKSPACE_MIN};
+        (0..n)
+            .map(|_| {
+                let p = Vector::new(
+                    rng.random_range(WORKSPACE_MIN[0]..WORKSPACE_MAX[0]),
+                    rng.random_range(WORKSPACE_MIN[1]..WORKSPACE_MAX[1]),
+                    rng.random_range(WORKSPACE_MIN[2]..WORKSPACE_MAX[2]),
+                );
+                let q = Rotation::from_xyzw(
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                    rng.random_range(-1.0..1.0),
+                );
+                KeyframeAction::new(p, q.normalize(), rng.random_bool(0.5), rng.random_bool(0.5))
+            })
+            .collect()
+    }
+
     /// Run the scripted expert to its last keyframe (a demonstration).
     pub fn run_expert(&mut self, record: &mut dyn FnMut(&World, &KeyframeAction)) -> EpisodeResult {
         let actions = self.task.expert(&self.world);
@@ -278,64 +329,93 @@ mod tests {
     use super::*;
 
     /// Expert success, mean keyframes and do-nothing success over `seeds` seeds of every variation.
-    pub(crate) fn check_skill(name: &str, seeds: std::ops::Range<u64>) {
+    fn check_skill(spec: &'static SkillSpec, seeds: std::ops::Range<u64>) {
         let cfg = SimConfig::default_preset();
-        let spec = lookup(name).unwrap();
         for v in 0..spec.variations {
-            let mut ok = 0;
-            let mut kf = 0;
             let mut fails = Vec::new();
             for seed in seeds.clone() {
                 let mut ep = spec.episode(&cfg, seed, v).unwrap();
                 let r = ep.run_expert(&mut |_, _| {});
-                if r.success {
-                    ok += 1;
-                } else {
+                if !r.success {
                     fails.push((seed, r.error.map(|e| e.to_string())));
                 }
-                kf += r.keyframes;
                 let mut idle = spec.episode(&cfg, seed, v).unwrap();
                 assert!(
                     !idle.run_actions(&[], true, &mut |_, _| {}).success,
-                    "{name} v{v} seed {seed}: succeeds doing nothing"
+                    "{} v{v} seed {seed}: succeeds doing nothing",
+                    spec.name
                 );
             }
-            let n = seeds.end - seeds.start;
-            eprintln!(
-                "{name} v{v}: expert {ok}/{n}, mean keyframes {:.2}",
-                kf as f32 / n as f32
+            assert!(
+                fails.is_empty(),
+                "{} v{v}: expert failed on {fails:?}",
+                spec.name
             );
-            assert_eq!(ok, n as usize, "{name} v{v}: expert failed on {fails:?}");
         }
     }
 
     #[test]
-    fn close_microwave_expert_and_idle() {
-        check_skill("close_microwave", 0..3);
+    fn every_skill_expert_succeeds_and_idle_fails() {
+        for spec in ALL {
+            let seeds = if spec.variations > 3 { 0..1 } else { 0..3 };
+            check_skill(spec, seeds);
+        }
     }
 
     #[test]
-    fn meat_off_grill_expert_and_idle() {
-        check_skill("meat_off_grill", 0..3);
+    fn random_policy_almost_never_succeeds() {
+        let cfg = SimConfig::default_preset();
+        let (mut ok, mut n) = (0, 0);
+        for spec in ALL {
+            for seed in 0..3u64 {
+                let v = seed as usize % spec.variations;
+                let mut ep = spec.episode(&cfg, seed, v).unwrap();
+                let mut rng = crate::util::rng_for(seed, "test-random-policy");
+                let acts = Episode::random_actions(&mut rng, 25);
+                ok += usize::from(ep.run_actions(&acts, true, &mut |_, _| {}).success);
+                n += 1;
+            }
+        }
+        assert!(ok * 10 <= n, "random policy succeeded in {ok}/{n} episodes");
     }
 
     #[test]
-    fn open_grill_expert_and_idle() {
-        check_skill("open_grill", 0..3);
+    fn table_is_complete_and_consistent() {
+        let kitchen: Vec<_> = suite(Suite::Kitchen).collect();
+        assert_eq!(kitchen.len(), 10);
+        for (i, s) in kitchen.iter().enumerate() {
+            assert_eq!(s.id, i + 1, "{} out of the paper's order", s.name);
+        }
+        let variations: usize = kitchen.iter().map(|s| s.variations).sum();
+        assert_eq!(variations, 1 + 2 + 1 + 1 + 20 + 2 + 3 + 1 + 1 + 3);
+        let cfg = SimConfig::default_preset();
+        for s in ALL {
+            let ep = s.episode(&cfg, 0, 0).unwrap();
+            let all = ep.task.instructions();
+            assert!(all.contains(&ep.instruction));
+            assert!(
+                all.iter().all(|t| !t.contains("%s")),
+                "{}: unfilled template",
+                s.name
+            );
+        }
     }
 
     #[test]
-    fn open_wine_bottle_expert_and_idle() {
-        check_skill("open_wine_bottle", 0..3);
-    }
-
-    #[test]
-    fn pick_up_cup_expert_and_idle() {
-        check_skill("pick_up_cup", 0..1);
-    }
-
-    #[test]
-    fn turn_tap_expert_and_idle() {
-        check_skill("turn_tap", 0..3);
+    fn episodes_follow_the_seed() {
+        let cfg = SimConfig::default_preset();
+        let spec = lookup("pick_up_cup").unwrap();
+        let a = spec.episode(&cfg, 5, 3).unwrap();
+        let b = spec.episode(&cfg, 5, 3).unwrap();
+        let c = spec.episode(&cfg, 6, 3).unwrap();
+        assert_eq!(a.world.state_bits(), b.world.state_bits());
+        assert_eq!(a.instruction, b.instruction);
+        assert_ne!(a.world.state_bits(), c.world.state_bits());
+        // variation 3 is RLBench's fourth colour
+        assert!(
+            a.instruction.contains(common::COLORS[3].0),
+            "{}",
+            a.instruction
+        );
     }
 }

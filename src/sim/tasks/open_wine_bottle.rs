@@ -1,7 +1,7 @@
 //! open_wine_bottle (Kitchen 4): the cap turns on a revolute joint about the bottle's axis; once
 //! it has turned past 150 degrees it comes free (RLBench re-parents it in `step()`), and success
 //! is the cap out of the `cap_detector` volume at the neck. Expert: above the cap, grasp it,
-//! twist 170 degrees, lift 10 cm.
+//! twist 175 degrees, lift 10 cm.
 //!
 //! Difference from RLBench: there the cap is not a registered graspable and the real gripper's
 //! friction turns it; our gripper holds only graspables, so the cap is registered.
@@ -31,7 +31,7 @@ const RELEASE_TURN: f32 = 150.0f32 * std::f32::consts::PI / 180.0;
 pub struct OpenWineBottle {
     bottle: RigidBodyHandle,
     cap: RigidBodyHandle,
-    joint: Option<ImpulseJointHandle>,
+    joint: Option<MultibodyJointHandle>,
     detector: ColliderHandle,
     yaw: f32,
 }
@@ -61,8 +61,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         [30, 90, 40],
     );
     let top = BODY_H + NECK_H;
-    let cap_pose =
-        base * Pose::from_parts(Vector::new(0.0, 0.0, top), Rotation::from_rotation_z(yaw));
+    let cap_pose = base * Pose::from_translation(Vector::new(0.0, 0.0, top));
     let cap = world.add_body(
         RigidBodyBuilder::dynamic()
             .pose(cap_pose)
@@ -76,14 +75,19 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         [150, 30, 40],
     );
     world.graspable.push(cap);
-    let joint = RevoluteJointBuilder::new(Vector::Z)
-        .local_anchor1(Vector::new(0.0, 0.0, top))
-        .local_anchor2(Vector::ZERO)
-        .contacts_enabled(false);
-    let joint = world.physics.insert_impulse_joint(bottle, cap, joint);
-    let det_body = world.add_body(RigidBodyBuilder::fixed().pose(base));
+    let joint = super::common::revolute_with_friction(
+        RevoluteJointBuilder::new(Vector::Z)
+            .local_anchor1(Vector::new(0.0, 0.0, top))
+            .local_anchor2(Vector::ZERO)
+            .contacts_enabled(false),
+        0.1,
+    );
+    // a multibody (reduced-coordinate) joint: the cap cannot be pulled off the bottle's axis,
+    // only turned; with an impulse joint a random grasp could yank it off without unscrewing
+    let joint = world.physics.insert_multibody_joint(bottle, cap, joint);
+    // the detector rides on the bottle: knocking the bottle over does not uncap it
     let detector = world.add_sensor(
-        det_body,
+        bottle,
         "wine_bottle/cap_detector",
         upright(0.05, 0.03, top + 0.01),
     );
@@ -91,18 +95,17 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     Box::new(OpenWineBottle {
         bottle,
         cap,
-        joint: Some(joint),
+        joint,
         detector,
         yaw,
     })
 }
 
 impl OpenWineBottle {
+    /// The cap's turn on its joint (the multibody joint starts at 0); `yaw` only sets how the
+    /// expert's fingers meet the round cap.
     fn turn(&self, world: &World) -> f32 {
-        super::common::revolute_angle(world, self.bottle, self.cap, Vector::Z) - self.yaw_offset()
-    }
-    fn yaw_offset(&self) -> f32 {
-        self.yaw
+        super::common::revolute_angle(world, self.bottle, self.cap, Vector::Z)
     }
 }
 
@@ -120,7 +123,7 @@ impl Task for OpenWineBottle {
                 t += 2.0 * std::f32::consts::PI;
             }
             if t.abs() > RELEASE_TURN {
-                world.physics.remove_impulse_joint(j);
+                world.physics.remove_multibody_joint(j);
                 self.joint = None;
             }
         }
@@ -134,7 +137,7 @@ impl Task for OpenWineBottle {
         let c = world.body_pose(self.cap);
         let p = c.translation + Vector::new(0.0, 0.0, CAP_H / 2.0 - 0.005);
         let rot = top_down(self.yaw);
-        let twisted = Rotation::from_rotation_z(170.0f32.to_radians()) * rot;
+        let twisted = Rotation::from_rotation_z(175.0f32.to_radians()) * rot;
         vec![
             KeyframeAction::new(p + Vector::new(0.0, 0.0, 0.1), rot, true, false),
             KeyframeAction::new(p, rot, false, false),
