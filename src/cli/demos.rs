@@ -271,6 +271,24 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
                 .unwrap_or_default()
         );
     }
+    println!("| skill | expert success | mean keyframes (paper) |");
+    println!("|---|---|---|");
+    for s in &specs {
+        let mine: Vec<_> = jobs
+            .iter()
+            .zip(&results)
+            .filter(|((j, _, _), _)| j.name == s.name)
+            .map(|(_, r)| &r.0)
+            .collect();
+        let ok = mine.iter().filter(|r| r.success).count();
+        let kf = mine.iter().map(|r| r.keyframes).sum::<usize>() as f32 / mine.len().max(1) as f32;
+        println!(
+            "| {} | {ok}/{} | {kf:.1} ({:.1}) |",
+            s.name,
+            mine.len(),
+            s.paper_keyframes
+        );
+    }
     eprintln!("{} episodes, {} failed", results.len(), failed);
     Ok(0)
 }

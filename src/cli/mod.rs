@@ -28,6 +28,11 @@ pub enum Command {
 /// Parse the process arguments, run, and return the exit code.
 pub fn main() -> i32 {
     crate::util::tune_allocator();
+    // `nbagent demos ... | head` should end quietly, as other Unix tools do, not panic on EPIPE
+    #[cfg(unix)]
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {

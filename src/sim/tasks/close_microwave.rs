@@ -1,7 +1,7 @@
 //! close_microwave (Kitchen 1): the door swings on a vertical revolute hinge; success when it
 //! has turned more than 40 degrees from where it started (RLBench `JointCondition(door, 40°)`).
 //! The base is placed with yaw in ±π/8. Expert: closed gripper beside the door's outer face,
-//! then a push along the door's arc (ignore_collisions).
+//! then one push towards shut (ignore_collisions).
 
 use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle};
 use super::Task;
@@ -126,11 +126,10 @@ impl Task for CloseMicrowave {
         let theta = self.angle(world);
         // the gripper's half depth (palm) plus the door's half thickness plus clearance
         let start = self.push_pose(theta, 0.06);
-        let push = self.push_pose(theta - 60.0f32.to_radians(), 0.03);
-        let end = self.push_pose(5.0f32.to_radians(), 0.03);
+        // one push along the chord to nearly shut: the door runs ahead of the gripper
+        let end = self.push_pose(10.0f32.to_radians(), 0.03);
         vec![
             KeyframeAction::new(start.translation, start.rotation, false, false),
-            KeyframeAction::new(push.translation, push.rotation, false, true),
             KeyframeAction::new(end.translation, end.rotation, false, true),
         ]
     }

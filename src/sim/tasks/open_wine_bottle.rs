@@ -1,6 +1,6 @@
 //! open_wine_bottle (Kitchen 4): the cap turns on a revolute joint about the bottle's axis; once
 //! it has turned past 150 degrees it comes free (RLBench re-parents it in `step()`), and success
-//! is the cap out of the `cap_detector` volume at the neck. Expert: above the cap, grasp it,
+//! is the cap out of the `cap_detector` volume at the neck. Expert: grasp the cap,
 //! twist 175 degrees, lift 10 cm.
 //!
 //! Difference from RLBench: there the cap is not a registered graspable and the real gripper's
@@ -139,7 +139,7 @@ impl Task for OpenWineBottle {
         let rot = top_down(self.yaw);
         let twisted = Rotation::from_rotation_z(175.0f32.to_radians()) * rot;
         vec![
-            KeyframeAction::new(p + Vector::new(0.0, 0.0, 0.1), rot, true, false),
+            // the planner lifts over the neck on its own: no separate pre-grasp pose
             KeyframeAction::new(p, rot, false, false),
             KeyframeAction::new(p, twisted, false, true),
             KeyframeAction::new(p + Vector::new(0.0, 0.0, 0.1), twisted, false, true),
