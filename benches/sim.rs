@@ -10,8 +10,7 @@ fn typical_world() -> (World, SimConfig) {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     let spec = scene::lookup("tabletop").expect("tabletop scene");
-    spec.build_into(&mut world, &mut nbagent::util::rng_for(0, "bench"), 0, 60)
-        .expect("builds");
+    spec.build_into(&mut world, &mut nbagent::util::rng_for(0, "bench"), 0, 60).expect("builds");
     (world, cfg)
 }
 
@@ -21,9 +20,7 @@ fn render(c: &mut Criterion) {
     let mut renderer = Renderer::new();
     let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
     let mut g = c.benchmark_group("render");
-    g.throughput(Throughput::Elements(
-        (cfg.cameras.width * cfg.cameras.height) as u64,
-    ));
+    g.throughput(Throughput::Elements((cfg.cameras.width * cfg.cameras.height) as u64));
     g.bench_function("front_128x128_rgb_depth_seg", |b| {
         b.iter(|| {
             renderer.render(&world, &rig.front, &mut frame);
@@ -42,13 +39,8 @@ fn physics(c: &mut Criterion) {
         b.iter(|| {
             // the gripper sweeps a circle just above the table, pushing objects as it goes
             t += 1.0 / 120.0;
-            let p = Vector::new(
-                0.2 + 0.3 * (0.5 * t).cos(),
-                0.3 * (0.5 * t).sin(),
-                TABLE_TOP_Z + 0.04,
-            );
-            world.gripper.target =
-                Pose::from_parts(p, Rotation::from_rotation_x(std::f32::consts::PI));
+            let p = Vector::new(0.2 + 0.3 * (0.5 * t).cos(), 0.3 * (0.5 * t).sin(), TABLE_TOP_Z + 0.04);
+            world.gripper.target = Pose::from_parts(p, Rotation::from_rotation_x(std::f32::consts::PI));
             world.step();
         })
     });

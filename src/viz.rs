@@ -23,41 +23,22 @@ pub enum VizError {
 pub fn write_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result<(), VizError> {
     let mut bytes = Vec::new();
     let enc = image::codecs::png::PngEncoder::new(&mut bytes);
-    image::ImageEncoder::write_image(
-        enc,
-        rgb,
-        width as u32,
-        height as u32,
-        image::ExtendedColorType::Rgb8,
-    )
-    .map_err(|source| VizError::Encode {
-        path: path.display().to_string(),
-        source,
-    })?;
-    crate::util::write_atomic(path, &bytes).map_err(|source| VizError::Write {
-        path: path.display().to_string(),
-        source,
-    })
+    image::ImageEncoder::write_image(enc, rgb, width as u32, height as u32, image::ExtendedColorType::Rgb8)
+        .map_err(|source| VizError::Encode { path: path.display().to_string(), source })?;
+    crate::util::write_atomic(path, &bytes)
+        .map_err(|source| VizError::Write { path: path.display().to_string(), source })
 }
 
 /// Turbo-like colour map of t in [0, 1] (near = dark blue, far = dark red).
 pub fn colormap(t: f32) -> [u8; 3] {
     let t = t.clamp(0.0, 1.0);
     // Polynomial fit of Google's Turbo map (Mikhailov 2019)
-    let r = 0.13572138
-        + t * (4.6153926
-            + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
-    let g = 0.09140261
-        + t * (2.19418839
-            + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
-    let b = 0.1066733
-        + t * (12.64194608
-            + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
-    [
-        (r.clamp(0.0, 1.0) * 255.0) as u8,
-        (g.clamp(0.0, 1.0) * 255.0) as u8,
-        (b.clamp(0.0, 1.0) * 255.0) as u8,
-    ]
+    let r =
+        0.13572138 + t * (4.6153926 + t * (-42.66032258 + t * (132.13108234 + t * (-152.94239396 + t * 59.28637943))));
+    let g = 0.09140261 + t * (2.19418839 + t * (4.84296658 + t * (-14.18503333 + t * (4.27729857 + t * 2.82956604))));
+    let b =
+        0.1066733 + t * (12.64194608 + t * (-60.58204836 + t * (110.36276771 + t * (-89.90310912 + t * 27.34824973))));
+    [(r.clamp(0.0, 1.0) * 255.0) as u8, (g.clamp(0.0, 1.0) * 255.0) as u8, (b.clamp(0.0, 1.0) * 255.0) as u8]
 }
 
 /// Depth as colour, scaled between the nearest and farthest surface; no surface is black.
@@ -65,17 +46,7 @@ pub fn depth_to_rgb(frame: &Frame) -> Vec<u8> {
     let valid = frame.depth.iter().copied().filter(|d| *d > 0.0);
     let (lo, hi) = valid.fold((f32::MAX, 0.0f32), |(lo, hi), d| (lo.min(d), hi.max(d)));
     let span = (hi - lo).max(1e-6);
-    frame
-        .depth
-        .iter()
-        .flat_map(|&d| {
-            if d > 0.0 {
-                colormap((d - lo) / span)
-            } else {
-                [0, 0, 0]
-            }
-        })
-        .collect()
+    frame.depth.iter().flat_map(|&d| if d > 0.0 { colormap((d - lo) / span) } else { [0, 0, 0] }).collect()
 }
 
 /// A distinct colour per segmentation id (0 = black).

@@ -4,11 +4,7 @@ use std::path::Path;
 use std::process::{Command, Output};
 
 fn nbagent(args: &[&str], cwd: &Path) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_nbagent"))
-        .args(args)
-        .current_dir(cwd)
-        .output()
-        .expect("binary runs")
+    Command::new(env!("CARGO_BIN_EXE_nbagent")).args(args).current_dir(cwd).output().expect("binary runs")
 }
 
 fn stderr(o: &Output) -> String {
@@ -19,35 +15,17 @@ fn stderr(o: &Output) -> String {
 fn render_writes_every_camera() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("pics");
-    let o = nbagent(
-        &[
-            "render",
-            "--skill",
-            "tabletop",
-            "--seed",
-            "4",
-            "--out",
-            out.to_str().unwrap(),
-        ],
-        dir.path(),
-    );
+    let o = nbagent(&["render", "--skill", "tabletop", "--seed", "4", "--out", out.to_str().unwrap()], dir.path());
     assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
     let listed = String::from_utf8_lossy(&o.stdout);
     // front + 21 NeRF views, three pictures each, and the metadata
     assert_eq!(listed.lines().count(), 22 * 3 + 1, "{listed}");
-    for name in [
-        "front_rgb.png",
-        "front_depth.png",
-        "front_seg.png",
-        "view20_rgb.png",
-        "scene.json",
-    ] {
+    for name in ["front_rgb.png", "front_depth.png", "front_seg.png", "view20_rgb.png", "scene.json"] {
         assert!(out.join(name).is_file(), "{name} written");
     }
     let png = std::fs::read(out.join("front_rgb.png")).unwrap();
     assert_eq!(&png[1..4], b"PNG");
-    let meta: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(out.join("scene.json")).unwrap()).unwrap();
+    let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("scene.json")).unwrap()).unwrap();
     let seg = meta["segmentation"].as_array().unwrap();
     assert_eq!(seg[0], "background");
     assert!(seg.iter().any(|s| s == "table/top"));
@@ -58,66 +36,30 @@ fn render_writes_every_camera() {
 #[test]
 fn unknown_skill_is_rejected_with_exit_code_2() {
     let dir = tempfile::tempdir().unwrap();
-    let o = nbagent(
-        &["render", "--skill", "open_the_fridge", "--out", "x"],
-        dir.path(),
-    );
+    let o = nbagent(&["render", "--skill", "open_the_fridge", "--out", "x"], dir.path());
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
     assert!(e.contains("unknown skill `open_the_fridge`"), "{e}");
     assert!(e.contains("tabletop"), "lists the known skills: {e}");
-    assert!(
-        !dir.path().join("x").exists(),
-        "nothing written on bad input"
-    );
+    assert!(!dir.path().join("x").exists(), "nothing written on bad input");
 }
 
 #[test]
 fn bad_variation_is_rejected_with_exit_code_2() {
     let dir = tempfile::tempdir().unwrap();
-    let o = nbagent(
-        &[
-            "render",
-            "--skill",
-            "tabletop",
-            "--variation",
-            "7",
-            "--out",
-            "x",
-        ],
-        dir.path(),
-    );
+    let o = nbagent(&["render", "--skill", "tabletop", "--variation", "7", "--out", "x"], dir.path());
     assert_eq!(o.status.code(), Some(2));
-    assert!(
-        stderr(&o).contains("variation 7 does not exist"),
-        "{}",
-        stderr(&o)
-    );
+    assert!(stderr(&o).contains("variation 7 does not exist"), "{}", stderr(&o));
 }
 
 #[test]
 fn bad_config_key_is_named_with_exit_code_2() {
     let dir = tempfile::tempdir().unwrap();
-    let preset =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/sim.toml")).unwrap();
+    let preset = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/sim.toml")).unwrap();
     let bad = dir.path().join("sim.toml");
-    std::fs::write(
-        &bad,
-        preset.replace("[cameras]", "[cameras]\nresolution = 256"),
-    )
-    .unwrap();
-    let o = nbagent(
-        &[
-            "render",
-            "--skill",
-            "tabletop",
-            "--sim-config",
-            bad.to_str().unwrap(),
-            "--out",
-            "x",
-        ],
-        dir.path(),
-    );
+    std::fs::write(&bad, preset.replace("[cameras]", "[cameras]\nresolution = 256")).unwrap();
+    let o =
+        nbagent(&["render", "--skill", "tabletop", "--sim-config", bad.to_str().unwrap(), "--out", "x"], dir.path());
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
     assert!(e.contains("sim.toml"), "names the file: {e}");
@@ -128,51 +70,22 @@ fn bad_config_key_is_named_with_exit_code_2() {
 #[test]
 fn out_of_range_config_value_is_named() {
     let dir = tempfile::tempdir().unwrap();
-    let preset =
-        std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/sim.toml")).unwrap();
+    let preset = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/configs/sim.toml")).unwrap();
     let bad = dir.path().join("sim.toml");
     std::fs::write(&bad, preset.replace("fov_deg = 50.0", "fov_deg = 500.0")).unwrap();
-    let o = nbagent(
-        &[
-            "render",
-            "--skill",
-            "tabletop",
-            "--sim-config",
-            bad.to_str().unwrap(),
-            "--out",
-            "x",
-        ],
-        dir.path(),
-    );
+    let o =
+        nbagent(&["render", "--skill", "tabletop", "--sim-config", bad.to_str().unwrap(), "--out", "x"], dir.path());
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
-    assert!(
-        e.contains("cameras.fov_deg") && e.contains("500") && e.contains("between 5 and 150"),
-        "{e}"
-    );
+    assert!(e.contains("cameras.fov_deg") && e.contains("500") && e.contains("between 5 and 150"), "{e}");
 }
 
 #[test]
 fn missing_config_file_is_named() {
     let dir = tempfile::tempdir().unwrap();
-    let o = nbagent(
-        &[
-            "render",
-            "--skill",
-            "tabletop",
-            "--sim-config",
-            "nope.toml",
-            "--out",
-            "x",
-        ],
-        dir.path(),
-    );
+    let o = nbagent(&["render", "--skill", "tabletop", "--sim-config", "nope.toml", "--out", "x"], dir.path());
     assert_eq!(o.status.code(), Some(2));
-    assert!(
-        stderr(&o).contains("cannot read config file nope.toml"),
-        "{}",
-        stderr(&o)
-    );
+    assert!(stderr(&o).contains("cannot read config file nope.toml"), "{}", stderr(&o));
 }
 
 #[test]

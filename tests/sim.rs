@@ -4,8 +4,8 @@ use nbagent::config::SimConfig;
 use nbagent::sim::executor::actuate;
 use nbagent::sim::scene;
 use nbagent::sim::{
-    Camera, Control, ExecError, ExecOutcome, Executor, Frame, Intrinsics, KeyframeAction, Pose,
-    Renderer, Rotation, Vector, World, TABLE_TOP_Z,
+    Camera, Control, ExecError, ExecOutcome, Executor, Frame, Intrinsics, KeyframeAction, Pose, Renderer, Rotation,
+    Vector, World, TABLE_TOP_Z,
 };
 use rapier3d::prelude::*;
 use std::f32::consts::{FRAC_PI_2, PI};
@@ -18,19 +18,11 @@ fn run(world: &mut World, a: KeyframeAction) -> ExecOutcome {
     Executor::execute(world, &a, &mut |_| Control::Continue).expect("action executes")
 }
 
-fn add_box(
-    world: &mut World,
-    name: &str,
-    center: Vector,
-    half: Vector,
-    graspable: bool,
-) -> RigidBodyHandle {
+fn add_box(world: &mut World, name: &str, center: Vector, half: Vector, graspable: bool) -> RigidBodyHandle {
     world.add_object(
         name,
         Pose::from_translation(center),
-        ColliderBuilder::cuboid(half.x, half.y, half.z)
-            .density(400.0)
-            .friction(0.9),
+        ColliderBuilder::cuboid(half.x, half.y, half.z).density(400.0).friction(0.9),
         [200, 40, 40],
         graspable,
     )
@@ -41,94 +33,37 @@ fn gripper_grasps_lifts_and_releases_a_box() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     let half = Vector::new(0.02, 0.02, 0.03);
-    let b = add_box(
-        &mut world,
-        "box",
-        Vector::new(0.3, 0.1, TABLE_TOP_Z + half.z),
-        half,
-        true,
-    );
+    let b = add_box(&mut world, "box", Vector::new(0.3, 0.1, TABLE_TOP_Z + half.z), half, true);
     for _ in 0..30 {
         world.step();
     }
     let z0 = world.body_pose(b).translation.z;
     let grasp_z = z0 + 0.01;
-    run(
-        &mut world,
-        KeyframeAction::new(
-            Vector::new(0.3, 0.1, grasp_z + 0.12),
-            top_down(0.0),
-            true,
-            false,
-        ),
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(0.3, 0.1, grasp_z), top_down(0.0), true, false),
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(0.3, 0.1, grasp_z), top_down(0.0), false, false),
-    );
+    run(&mut world, KeyframeAction::new(Vector::new(0.3, 0.1, grasp_z + 0.12), top_down(0.0), true, false));
+    run(&mut world, KeyframeAction::new(Vector::new(0.3, 0.1, grasp_z), top_down(0.0), true, false));
+    run(&mut world, KeyframeAction::new(Vector::new(0.3, 0.1, grasp_z), top_down(0.0), false, false));
     assert!(world.gripper.is_grasping(b), "box attached on close");
     // the fingers stop on the box's faces (2 cm half width), not fully closed
-    assert!(
-        (world.gripper.opening - 0.02).abs() < 0.003,
-        "finger opening {}",
-        world.gripper.opening
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(
-            Vector::new(0.35, 0.0, grasp_z + 0.25),
-            top_down(0.3),
-            false,
-            false,
-        ),
-    );
+    assert!((world.gripper.opening - 0.02).abs() < 0.003, "finger opening {}", world.gripper.opening);
+    run(&mut world, KeyframeAction::new(Vector::new(0.35, 0.0, grasp_z + 0.25), top_down(0.3), false, false));
     let lifted = world.body_pose(b).translation;
-    assert!(
-        (lifted.z - (z0 + 0.25)).abs() < 0.01,
-        "box lifted with the gripper: z {} vs {}",
-        lifted.z,
-        z0 + 0.25
-    );
-    assert!(
-        (lifted.x - 0.35).abs() < 0.01 && lifted.y.abs() < 0.01,
-        "box carried along: {lifted:?}"
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(
-            Vector::new(0.35, 0.0, grasp_z + 0.25),
-            top_down(0.3),
-            true,
-            false,
-        ),
-    );
+    assert!((lifted.z - (z0 + 0.25)).abs() < 0.01, "box lifted with the gripper: z {} vs {}", lifted.z, z0 + 0.25);
+    assert!((lifted.x - 0.35).abs() < 0.01 && lifted.y.abs() < 0.01, "box carried along: {lifted:?}");
+    run(&mut world, KeyframeAction::new(Vector::new(0.35, 0.0, grasp_z + 0.25), top_down(0.3), true, false));
     assert!(!world.gripper.is_grasping(b));
     for _ in 0..240 {
         world.step();
     }
     let dropped = world.body_pose(b).translation;
-    assert!(
-        dropped.z < TABLE_TOP_Z + 0.1,
-        "released box fell back to the table: {dropped:?}"
-    );
-    assert!(
-        dropped.z > TABLE_TOP_Z,
-        "and rests on it, not through it: {dropped:?}"
-    );
+    assert!(dropped.z < TABLE_TOP_Z + 0.1, "released box fell back to the table: {dropped:?}");
+    assert!(dropped.z > TABLE_TOP_Z, "and rests on it, not through it: {dropped:?}");
 }
 
 #[test]
 fn closing_on_nothing_closes_fully_and_grasps_nothing() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
-    assert_eq!(
-        actuate(&mut world, false, &mut |_| Control::Continue),
-        ExecOutcome::Completed
-    );
+    assert_eq!(actuate(&mut world, false, &mut |_| Control::Continue), ExecOutcome::Completed);
     assert_eq!(world.gripper.opening, 0.0);
     assert!(world.gripper.grasps.is_empty());
 }
@@ -138,21 +73,10 @@ fn drawer_on_prismatic_joint_opens_when_pulled() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     let (cx, cz) = (0.05, TABLE_TOP_Z + 0.15);
-    let cabinet =
-        world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(cx - 0.16, 0.0, cz)));
-    world.add_part(
-        cabinet,
-        "cabinet/body",
-        ColliderBuilder::cuboid(0.05, 0.16, 0.15),
-        [90, 90, 140],
-    );
+    let cabinet = world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(cx - 0.16, 0.0, cz)));
+    world.add_part(cabinet, "cabinet/body", ColliderBuilder::cuboid(0.05, 0.16, 0.15), [90, 90, 140]);
     let drawer = world.add_body(RigidBodyBuilder::dynamic().translation(Vector::new(cx, 0.0, cz)));
-    world.add_part(
-        drawer,
-        "cabinet/drawer",
-        ColliderBuilder::cuboid(0.1, 0.15, 0.05).density(200.0),
-        [150, 150, 200],
-    );
+    world.add_part(drawer, "cabinet/drawer", ColliderBuilder::cuboid(0.1, 0.15, 0.05).density(200.0), [150, 150, 200]);
     world.add_part(
         drawer,
         "cabinet/handle",
@@ -168,48 +92,20 @@ fn drawer_on_prismatic_joint_opens_when_pulled() {
     world.step();
     let start_x = world.body_pose(drawer).translation.x;
     // facing the handle: local z -> world -x, fingers closing vertically (local y -> world z)
-    let rot = Rotation::from_mat3(&rapier3d::glamx::Mat3::from_cols(
-        -Vector::Y,
-        Vector::Z,
-        -Vector::X,
-    ));
+    let rot = Rotation::from_mat3(&rapier3d::glamx::Mat3::from_cols(-Vector::Y, Vector::Z, -Vector::X));
     let handle_x = cx + 0.13;
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(handle_x + 0.12, 0.0, cz), rot, true, false),
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(handle_x, 0.0, cz), rot, true, false),
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(handle_x, 0.0, cz), rot, false, false),
-    );
+    run(&mut world, KeyframeAction::new(Vector::new(handle_x + 0.12, 0.0, cz), rot, true, false));
+    run(&mut world, KeyframeAction::new(Vector::new(handle_x, 0.0, cz), rot, true, false));
+    run(&mut world, KeyframeAction::new(Vector::new(handle_x, 0.0, cz), rot, false, false));
     assert!(world.gripper.is_grasping(drawer), "handle grasped");
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(handle_x + 0.2, 0.0, cz), rot, false, true),
-    );
+    run(&mut world, KeyframeAction::new(Vector::new(handle_x + 0.2, 0.0, cz), rot, false, true));
     let opened = world.body_pose(drawer).translation.x - start_x;
-    assert!(
-        opened > 0.18 && opened < 0.21,
-        "drawer slid out by {opened} m"
-    );
+    assert!(opened > 0.18 && opened < 0.21, "drawer slid out by {opened} m");
     // the joint keeps it on its axis
     let p = world.body_pose(drawer).translation;
-    assert!(
-        p.y.abs() < 0.005 && (p.z - cz).abs() < 0.005,
-        "drawer left its axis: {p:?}"
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(handle_x + 0.2, 0.0, cz), rot, true, true),
-    );
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(handle_x + 0.5, 0.0, cz), rot, true, true),
-    );
+    assert!(p.y.abs() < 0.005 && (p.z - cz).abs() < 0.005, "drawer left its axis: {p:?}");
+    run(&mut world, KeyframeAction::new(Vector::new(handle_x + 0.2, 0.0, cz), rot, true, true));
+    run(&mut world, KeyframeAction::new(Vector::new(handle_x + 0.5, 0.0, cz), rot, true, true));
     let limit = world.body_pose(drawer).translation.x - start_x;
     assert!(limit <= 0.2501, "joint limit holds: {limit}");
 }
@@ -267,22 +163,13 @@ fn point_cloud_of_the_table_lies_on_it() {
     for (i, p) in points.iter().enumerate() {
         if frame.seg[i] == table {
             on_table += 1;
-            assert!(
-                (p[2] - TABLE_TOP_Z).abs() < 1e-3,
-                "point {p:?} off the table plane"
-            );
+            assert!((p[2] - TABLE_TOP_Z).abs() < 1e-3, "point {p:?} off the table plane");
             dmin = dmin.min(frame.depth[i]);
             dmax = dmax.max(frame.depth[i]);
         }
     }
-    assert!(
-        on_table > 96 * 96 / 2,
-        "most pixels see the table: {on_table}"
-    );
-    assert!(
-        dmax - dmin > 0.2,
-        "the view is oblique: depth spans {dmin}..{dmax}"
-    );
+    assert!(on_table > 96 * 96 / 2, "most pixels see the table: {on_table}");
+    assert!(dmax - dmin > 0.2, "the view is oblique: depth spans {dmin}..{dmax}");
 }
 
 #[test]
@@ -290,15 +177,12 @@ fn rasterised_depth_matches_rapier_ray_casts() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     let spec = scene::lookup("tabletop").unwrap();
-    spec.build_into(&mut world, &mut nbagent::util::rng_for(3, "test"), 0, 30)
-        .unwrap();
+    spec.build_into(&mut world, &mut nbagent::util::rng_for(3, "test"), 0, 30).unwrap();
     let rig = nbagent::sim::CameraRig::from_config(&cfg.cameras);
     let cam = &rig.front;
     let mut frame = Frame::new(128, 128);
     Renderer::new().render(&world, cam, &mut frame);
-    let qp = world
-        .physics
-        .query_pipeline_with_filter(QueryFilter::default().exclude_sensors());
+    let qp = world.physics.query_pipeline_with_filter(QueryFilter::default().exclude_sensors());
     let optical = cam.pose.rotation * Vector::Z;
     let (mut agree, mut both) = (0, 0);
     for v in 0..128 {
@@ -338,23 +222,11 @@ fn target_outside_workspace_is_refused() {
 fn blocked_straight_path_lifts_over_the_wall() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
-    let wall = world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(
-        0.25,
-        0.0,
-        TABLE_TOP_Z + 0.15,
-    )));
-    world.add_part(
-        wall,
-        "wall",
-        ColliderBuilder::cuboid(0.01, 0.3, 0.15),
-        [100, 100, 100],
-    );
+    let wall = world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(0.25, 0.0, TABLE_TOP_Z + 0.15)));
+    world.add_part(wall, "wall", ColliderBuilder::cuboid(0.01, 0.3, 0.15), [100, 100, 100]);
     world.step();
     let z = TABLE_TOP_Z + 0.1;
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(0.1, 0.0, z), top_down(0.0), true, false),
-    );
+    run(&mut world, KeyframeAction::new(Vector::new(0.1, 0.0, z), top_down(0.0), true, false));
     let wall_collider = world.part_by_name("wall").unwrap().1.collider;
     let fingers = world.gripper.fingers;
     let palm = world.gripper.palm;
@@ -366,14 +238,9 @@ fn blocked_straight_path_lifts_over_the_wall() {
             let wc = &w.physics.colliders[wall_collider];
             for h in fingers.iter().chain(std::iter::once(&palm)) {
                 let c = &w.physics.colliders[*h];
-                if rapier3d::parry::query::intersection_test(
-                    c.position(),
-                    c.shape(),
-                    wc.position(),
-                    wc.shape(),
-                )
-                .map(|i| i.intersecting)
-                .unwrap_or(false)
+                if rapier3d::parry::query::intersection_test(c.position(), c.shape(), wc.position(), wc.shape())
+                    .map(|i| i.intersecting)
+                    .unwrap_or(false)
                 {
                     touched = true;
                 }
@@ -385,10 +252,7 @@ fn blocked_straight_path_lifts_over_the_wall() {
     assert_eq!(out, ExecOutcome::Completed);
     assert!(!touched, "the gripper passed through the wall");
     let p = world.gripper.pose(&world).translation;
-    assert!(
-        (p - Vector::new(0.4, 0.0, z)).length() < 1e-4,
-        "reached the target: {p:?}"
-    );
+    assert!((p - Vector::new(0.4, 0.0, z)).length() < 1e-4, "reached the target: {p:?}");
     // ignore_collisions = 1 goes straight through contact, but not through fixed geometry
     let err = Executor::execute(
         &mut world,
@@ -396,10 +260,7 @@ fn blocked_straight_path_lifts_over_the_wall() {
         &mut |_| Control::Continue,
     )
     .unwrap_err();
-    assert!(
-        matches!(&err, ExecError::Blocked { obstacle, .. } if obstacle == "wall"),
-        "{err}"
-    );
+    assert!(matches!(&err, ExecError::Blocked { obstacle, .. } if obstacle == "wall"), "{err}");
 }
 
 #[test]
@@ -407,32 +268,17 @@ fn ignore_collisions_pushes_movable_objects_aside() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     let half = Vector::new(0.03, 0.03, 0.03);
-    let b = add_box(
-        &mut world,
-        "crate",
-        Vector::new(0.3, 0.0, TABLE_TOP_Z + half.z),
-        half,
-        false,
-    );
+    let b = add_box(&mut world, "crate", Vector::new(0.3, 0.0, TABLE_TOP_Z + half.z), half, false);
     let z = TABLE_TOP_Z + 0.04;
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(0.15, 0.0, z), top_down(0.0), false, false),
-    );
+    run(&mut world, KeyframeAction::new(Vector::new(0.15, 0.0, z), top_down(0.0), false, false));
     let before = world.body_pose(b).translation;
     // straight through the box's place: the planner would lift over it, ignore_collisions pushes it
-    run(
-        &mut world,
-        KeyframeAction::new(Vector::new(0.45, 0.0, z), top_down(0.0), false, true),
-    );
+    run(&mut world, KeyframeAction::new(Vector::new(0.45, 0.0, z), top_down(0.0), false, true));
     for _ in 0..60 {
         world.step();
     }
     let after = world.body_pose(b).translation;
-    assert!(
-        after.x > before.x + 0.1,
-        "box pushed along: {before:?} -> {after:?}"
-    );
+    assert!(after.x > before.x + 0.1, "box pushed along: {before:?} -> {after:?}");
 }
 
 #[test]
@@ -440,52 +286,18 @@ fn enclosed_target_reports_blocked() {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     // a closed box on the table; the target is inside it
-    let b = world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(
-        0.3,
-        0.0,
-        TABLE_TOP_Z + 0.15,
-    )));
+    let b = world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(0.3, 0.0, TABLE_TOP_Z + 0.15)));
     for (name, half, off) in [
-        (
-            "crate/top",
-            Vector::new(0.15, 0.15, 0.01),
-            Vector::new(0.0, 0.0, 0.14),
-        ),
-        (
-            "crate/front",
-            Vector::new(0.01, 0.15, 0.15),
-            Vector::new(0.14, 0.0, 0.0),
-        ),
-        (
-            "crate/back",
-            Vector::new(0.01, 0.15, 0.15),
-            Vector::new(-0.14, 0.0, 0.0),
-        ),
-        (
-            "crate/left",
-            Vector::new(0.15, 0.01, 0.15),
-            Vector::new(0.0, 0.14, 0.0),
-        ),
-        (
-            "crate/right",
-            Vector::new(0.15, 0.01, 0.15),
-            Vector::new(0.0, -0.14, 0.0),
-        ),
+        ("crate/top", Vector::new(0.15, 0.15, 0.01), Vector::new(0.0, 0.0, 0.14)),
+        ("crate/front", Vector::new(0.01, 0.15, 0.15), Vector::new(0.14, 0.0, 0.0)),
+        ("crate/back", Vector::new(0.01, 0.15, 0.15), Vector::new(-0.14, 0.0, 0.0)),
+        ("crate/left", Vector::new(0.15, 0.01, 0.15), Vector::new(0.0, 0.14, 0.0)),
+        ("crate/right", Vector::new(0.15, 0.01, 0.15), Vector::new(0.0, -0.14, 0.0)),
     ] {
-        world.add_part(
-            b,
-            name,
-            ColliderBuilder::cuboid(half.x, half.y, half.z).translation(off),
-            [90, 60, 30],
-        );
+        world.add_part(b, name, ColliderBuilder::cuboid(half.x, half.y, half.z).translation(off), [90, 60, 30]);
     }
     world.step();
-    let a = KeyframeAction::new(
-        Vector::new(0.3, 0.0, TABLE_TOP_Z + 0.1),
-        top_down(0.0),
-        true,
-        false,
-    );
+    let a = KeyframeAction::new(Vector::new(0.3, 0.0, TABLE_TOP_Z + 0.1), top_down(0.0), true, false);
     let err = Executor::execute(&mut world, &a, &mut |_| Control::Continue).unwrap_err();
     match &err {
         ExecError::Blocked { obstacle, .. } => assert!(obstacle.starts_with("crate/"), "{err}"),
@@ -520,31 +332,16 @@ fn episode_bits(seed: u64) -> (Vec<u32>, Vec<u8>, Vec<u32>) {
     let cfg = SimConfig::default_preset();
     let mut world = World::new(&cfg);
     let spec = scene::lookup("tabletop").unwrap();
-    spec.build_into(
-        &mut world,
-        &mut nbagent::util::rng_for(seed, "scene/tabletop"),
-        0,
-        20,
-    )
-    .unwrap();
+    spec.build_into(&mut world, &mut nbagent::util::rng_for(seed, "scene/tabletop"), 0, 20).unwrap();
     // sweep the gripper through the clutter so that it pushes things
     for (x, y) in [(0.0, -0.3), (0.5, 0.3), (0.1, 0.2)] {
-        let a = KeyframeAction::new(
-            Vector::new(x, y, TABLE_TOP_Z + 0.03),
-            top_down(x),
-            true,
-            true,
-        );
+        let a = KeyframeAction::new(Vector::new(x, y, TABLE_TOP_Z + 0.03), top_down(x), true, true);
         Executor::execute(&mut world, &a, &mut |_| Control::Continue).unwrap();
     }
     let rig = nbagent::sim::CameraRig::from_config(&cfg.cameras);
     let mut frame = Frame::new(128, 128);
     Renderer::new().render(&world, &rig.front, &mut frame);
-    (
-        world.state_bits(),
-        frame.rgb,
-        frame.depth.iter().map(|d| d.to_bits()).collect(),
-    )
+    (world.state_bits(), frame.rgb, frame.depth.iter().map(|d| d.to_bits()).collect())
 }
 
 #[test]

@@ -49,8 +49,8 @@ pub fn split_seed_base(split: &str) -> anyhow::Result<u64> {
 }
 
 pub fn select_skills(suite: &str, skills: Option<&str>) -> anyhow::Result<Vec<&'static SkillSpec>> {
-    let suite = Suite::parse(suite)
-        .with_context(|| format!("unknown suite `{suite}`; allowed: kitchen, living_room"))?;
+    let suite =
+        Suite::parse(suite).with_context(|| format!("unknown suite `{suite}`; allowed: kitchen, living_room"))?;
     let in_suite: Vec<_> = tasks::suite(suite).collect();
     if in_suite.is_empty() {
         bail!("suite `{}` has no skills implemented yet", suite.name());
@@ -62,12 +62,7 @@ pub fn select_skills(suite: &str, skills: Option<&str>) -> anyhow::Result<Vec<&'
             .map(|n| {
                 let spec = tasks::lookup(n.trim())?;
                 if spec.suite != suite {
-                    bail!(
-                        "skill `{}` is in suite {}, not {}",
-                        spec.name,
-                        spec.suite.name(),
-                        suite.name()
-                    );
+                    bail!("skill `{}` is in suite {}, not {}", spec.name, spec.suite.name(), suite.name());
                 }
                 Ok(spec)
             })
@@ -84,8 +79,7 @@ fn run_parallel<T: Send>(
 ) -> Vec<T> {
     let n = jobs.len();
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<T>>> =
-        (0..n).map(|_| std::sync::Mutex::new(None)).collect();
+    let results: Vec<std::sync::Mutex<Option<T>>> = (0..n).map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|s| {
         for _ in 0..threads.max(1) {
             s.spawn(|| loop {
@@ -101,18 +95,10 @@ fn run_parallel<T: Send>(
             });
         }
     });
-    results
-        .into_iter()
-        .filter_map(|m| m.into_inner().ok().flatten())
-        .collect()
+    results.into_iter().filter_map(|m| m.into_inner().ok().flatten()).collect()
 }
 
-fn expert_episode(
-    spec: &'static SkillSpec,
-    cfg: &SimConfig,
-    v: usize,
-    seed: u64,
-) -> (EpisodeResult, String) {
+fn expert_episode(spec: &'static SkillSpec, cfg: &SimConfig, v: usize, seed: u64) -> (EpisodeResult, String) {
     policy_episode(spec, cfg, v, seed, Policy::Expert)
 }
 
@@ -147,8 +133,7 @@ fn policy_episode(
                 Policy::Expert => ep.run_expert(&mut |_, _| {}),
                 Policy::Idle => ep.run_actions(&[], true, &mut |_, _| {}),
                 Policy::Random => {
-                    let mut rng =
-                        crate::util::rng_for(seed, &format!("random-policy/{}/{v}", spec.name));
+                    let mut rng = crate::util::rng_for(seed, &format!("random-policy/{}/{v}", spec.name));
                     let acts = tasks::Episode::random_actions(&mut rng, 25);
                     // a rollout as RLBench's: success or a refused action ends the episode
                     ep.run_actions(&acts, true, &mut |_, _| {})
@@ -156,15 +141,7 @@ fn policy_episode(
             };
             (r, ep.instruction)
         }
-        Err(e) => (
-            EpisodeResult {
-                success: false,
-                keyframes: 0,
-                steps: 0,
-                error: None,
-            },
-            e.to_string(),
-        ),
+        Err(e) => (EpisodeResult { success: false, keyframes: 0, steps: 0, error: None }, e.to_string()),
     }
 }
 
@@ -172,11 +149,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
     let cfg = SimConfig::load(a.sim_config.as_deref())?;
     let specs = select_skills(&a.suite, a.skills.as_deref())?;
     let base = split_seed_base(&a.split)?;
-    let threads = a.threads.unwrap_or_else(|| {
-        std::thread::available_parallelism()
-            .map(|n| n.get())
-            .unwrap_or(1)
-    });
+    let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     if a.check {
         let mut jobs = Vec::new();
         for s in &specs {
@@ -188,17 +161,13 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
         }
         let t0 = std::time::Instant::now();
         let policy = Policy::parse(&a.policy)?;
-        let f: fn(&'static SkillSpec, &SimConfig, usize, u64) -> (EpisodeResult, String) =
-            match policy {
-                Policy::Expert => expert_episode,
-                Policy::Idle => |s, c, v, seed| policy_episode(s, c, v, seed, Policy::Idle),
-                Policy::Random => |s, c, v, seed| policy_episode(s, c, v, seed, Policy::Random),
-            };
+        let f: fn(&'static SkillSpec, &SimConfig, usize, u64) -> (EpisodeResult, String) = match policy {
+            Policy::Expert => expert_episode,
+            Policy::Idle => |s, c, v, seed| policy_episode(s, c, v, seed, Policy::Idle),
+            Policy::Random => |s, c, v, seed| policy_episode(s, c, v, seed, Policy::Random),
+        };
         let results = run_parallel(jobs.clone(), threads, &cfg, f);
-        println!(
-            "| skill | variation | {} success | mean keyframes (paper) | failures (seed: reason) |",
-            a.policy
-        );
+        println!("| skill | variation | {} success | mean keyframes (paper) | failures (seed: reason) |", a.policy);
         println!("|---|---|---|---|---|");
         let mut all_ok = true;
         let mut i = 0;
@@ -208,8 +177,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
                 let seeds = &jobs[i..i + a.seeds as usize];
                 i += a.seeds as usize;
                 let ok = chunk.iter().filter(|(r, _)| r.success).count();
-                let kf = chunk.iter().map(|(r, _)| r.keyframes).sum::<usize>() as f32
-                    / chunk.len().max(1) as f32;
+                let kf = chunk.iter().map(|(r, _)| r.keyframes).sum::<usize>() as f32 / chunk.len().max(1) as f32;
                 let fails: Vec<String> = chunk
                     .iter()
                     .zip(seeds)
@@ -219,20 +187,13 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
                         format!(
                             "{}: {}",
                             j.2,
-                            r.error
-                                .as_ref()
-                                .map(|e| e.to_string())
-                                .unwrap_or_else(|| "success test not met".into())
+                            r.error.as_ref().map(|e| e.to_string()).unwrap_or_else(|| "success test not met".into())
                         )
                     })
                     .collect();
                 let pct = 100.0 * ok as f32 / chunk.len().max(1) as f32;
                 // the bar: experts succeed in at least 98%; idle and random in about none
-                all_ok &= if policy == Policy::Expert {
-                    pct >= 98.0
-                } else {
-                    pct <= 5.0
-                };
+                all_ok &= if policy == Policy::Expert { pct >= 98.0 } else { pct <= 5.0 };
                 println!(
                     "| {} | {v} | {ok}/{} ({pct:.0}%) | {kf:.1} ({:.1}) | {} |",
                     s.name,
@@ -242,11 +203,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
                 );
             }
         }
-        eprintln!(
-            "{} episodes in {:.1} s on {threads} threads",
-            results.len(),
-            t0.elapsed().as_secs_f32()
-        );
+        eprintln!("{} episodes in {:.1} s on {threads} threads", results.len(), t0.elapsed().as_secs_f32());
         return Ok(if all_ok { 0 } else { 1 });
     }
     let mut jobs = Vec::new();
@@ -265,29 +222,17 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
             if r.success { "success" } else { "FAILED" },
             r.keyframes,
             r.steps,
-            r.error
-                .as_ref()
-                .map(|e| format!(" ({e})"))
-                .unwrap_or_default()
+            r.error.as_ref().map(|e| format!(" ({e})")).unwrap_or_default()
         );
     }
     println!("| skill | expert success | mean keyframes (paper) |");
     println!("|---|---|---|");
     for s in &specs {
-        let mine: Vec<_> = jobs
-            .iter()
-            .zip(&results)
-            .filter(|((j, _, _), _)| j.name == s.name)
-            .map(|(_, r)| &r.0)
-            .collect();
+        let mine: Vec<_> =
+            jobs.iter().zip(&results).filter(|((j, _, _), _)| j.name == s.name).map(|(_, r)| &r.0).collect();
         let ok = mine.iter().filter(|r| r.success).count();
         let kf = mine.iter().map(|r| r.keyframes).sum::<usize>() as f32 / mine.len().max(1) as f32;
-        println!(
-            "| {} | {ok}/{} | {kf:.1} ({:.1}) |",
-            s.name,
-            mine.len(),
-            s.paper_keyframes
-        );
+        println!("| {} | {ok}/{} | {kf:.1} ({:.1}) |", s.name, mine.len(), s.paper_keyframes);
     }
     eprintln!("{} episodes, {} failed", results.len(), failed);
     Ok(0)

@@ -7,11 +7,7 @@ mod render;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(
-    name = "nbagent",
-    version,
-    about = "Never-ending behaviour cloning (NBAgent) on a rapier3d simulator"
-)]
+#[command(name = "nbagent", version, about = "Never-ending behaviour cloning (NBAgent) on a rapier3d simulator")]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,

@@ -40,10 +40,7 @@ pub struct RenderArgs {
 }
 
 /// The scene of a skill (after its settle steps) or of a simulator-core scene.
-fn build_scene(
-    cfg: &SimConfig,
-    a: &RenderArgs,
-) -> anyhow::Result<(World, &'static str, Option<String>)> {
+fn build_scene(cfg: &SimConfig, a: &RenderArgs) -> anyhow::Result<(World, &'static str, Option<String>)> {
     if let Ok(spec) = tasks::lookup(&a.skill) {
         let mut ep = spec.episode(cfg, a.seed, a.variation)?;
         for _ in 0..a.settle_steps.saturating_sub(tasks::SETTLE_STEPS) {
@@ -62,10 +59,7 @@ fn build_scene(
         return Ok((ep.world, spec.name, Some(ep.instruction)));
     }
     if a.after_expert {
-        anyhow::bail!(
-            "--after-expert needs a skill; `{}` is a scene without an expert",
-            a.skill
-        );
+        anyhow::bail!("--after-expert needs a skill; `{}` is a scene without an expert", a.skill);
     }
     let spec = scene::lookup(&a.skill).map_err(|_| scene::SceneError::UnknownSkill {
         name: a.skill.clone(),
@@ -93,24 +87,17 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
     }
     let (world, name, instruction) = build_scene(&cfg, &a)?;
     let rig = CameraRig::from_config(&cfg.cameras);
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create output directory {}", a.out.display()))?;
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create output directory {}", a.out.display()))?;
     let mut renderer = Renderer::new();
     let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
-    let cams: Vec<_> = if a.front_only {
-        vec![&rig.front]
-    } else {
-        rig.all().collect()
-    };
+    let cams: Vec<_> = if a.front_only { vec![&rig.front] } else { rig.all().collect() };
     let mut written = Vec::new();
     for cam in &cams {
         renderer.render(&world, cam, &mut frame);
         let (w, h) = (frame.width, frame.height);
-        for (kind, rgb) in [
-            ("rgb", frame.rgb.clone()),
-            ("depth", viz::depth_to_rgb(&frame)),
-            ("seg", viz::seg_to_rgb(&frame)),
-        ] {
+        for (kind, rgb) in
+            [("rgb", frame.rgb.clone()), ("depth", viz::depth_to_rgb(&frame)), ("seg", viz::seg_to_rgb(&frame))]
+        {
             let path = a.out.join(format!("{}_{kind}.png", cam.name));
             viz::write_png(&path, w, h, &rgb)?;
             written.push(path);
@@ -145,11 +132,6 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
     for p in &written {
         println!("{}", p.display());
     }
-    eprintln!(
-        "wrote {} files ({} cameras) to {}",
-        written.len(),
-        cams.len(),
-        a.out.display()
-    );
+    eprintln!("wrote {} files ({} cameras) to {}", written.len(), cams.len(), a.out.display());
     Ok(0)
 }

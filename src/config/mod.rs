@@ -22,12 +22,7 @@ pub enum ConfigError {
     #[error("config file {path}: {message}")]
     Parse { path: PathBuf, message: String },
     #[error("config file {path}: key `{key}` = {value} is not allowed: {allowed}")]
-    Invalid {
-        path: PathBuf,
-        key: String,
-        value: String,
-        allowed: String,
-    },
+    Invalid { path: PathBuf, key: String, value: String, allowed: String },
 }
 
 /// Where a config came from, for error messages.
@@ -56,10 +51,8 @@ pub fn parse_toml<T: DeserializeOwned>(text: &str, origin: &Path) -> Result<T, C
 
 /// Read and parse a TOML file.
 pub fn load_toml<T: DeserializeOwned>(path: &Path) -> Result<T, ConfigError> {
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text =
+        std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.to_path_buf(), source })?;
     parse_toml(&text, path)
 }
 

@@ -90,13 +90,7 @@ impl SimConfig {
 
     fn validate(&self, src: &Source) -> Result<(), ConfigError> {
         check_range(src, "physics.dt", self.physics.dt, 1e-4, 0.05)?;
-        check_range(
-            src,
-            "physics.solver_iterations",
-            self.physics.solver_iterations,
-            1,
-            64,
-        )?;
+        check_range(src, "physics.solver_iterations", self.physics.solver_iterations, 1, 64)?;
         let g = &self.gripper;
         check_range(src, "gripper.linear_speed", g.linear_speed, 0.01, 5.0)?;
         check_range(src, "gripper.angular_speed", g.angular_speed, 0.05, 20.0)?;
@@ -109,9 +103,7 @@ impl SimConfig {
         check_range(src, "cameras.height", c.height, 8, 2048)?;
         check_range(src, "cameras.fov_deg", c.fov_deg, 5.0, 150.0)?;
         check_range(src, "cameras.views", c.views, 0, 256)?;
-        let d: f32 = (0..3)
-            .map(|i| (c.front_position[i] - c.front_look_at[i]).powi(2))
-            .sum();
+        let d: f32 = (0..3).map(|i| (c.front_position[i] - c.front_look_at[i]).powi(2)).sum();
         if d.sqrt() < 1e-3 {
             return Err(src.invalid(
                 "cameras.front_look_at",
@@ -137,23 +129,16 @@ mod tests {
     #[test]
     fn unknown_key_is_named() {
         let text = DEFAULT_SIM_TOML.replace("[physics]", "[physics]\nbogus_key = 3");
-        let err = SimConfig::from_toml(&text, Path::new("my.toml"))
-            .unwrap_err()
-            .to_string();
+        let err = SimConfig::from_toml(&text, Path::new("my.toml")).unwrap_err().to_string();
         assert!(err.contains("my.toml"), "{err}");
         assert!(err.contains("bogus_key"), "{err}");
-        assert!(
-            err.contains("solver_iterations"),
-            "lists the allowed keys: {err}"
-        );
+        assert!(err.contains("solver_iterations"), "lists the allowed keys: {err}");
     }
 
     #[test]
     fn bad_value_is_named_with_range() {
         let text = DEFAULT_SIM_TOML.replace("width = 128", "width = 3");
-        let err = SimConfig::from_toml(&text, Path::new("c.toml"))
-            .unwrap_err()
-            .to_string();
+        let err = SimConfig::from_toml(&text, Path::new("c.toml")).unwrap_err().to_string();
         assert!(err.contains("cameras.width"), "{err}");
         assert!(err.contains("= 3"), "{err}");
         assert!(err.contains("between 8 and 2048"), "{err}");

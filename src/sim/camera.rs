@@ -19,23 +19,12 @@ impl Intrinsics {
     /// Square pixels, principal point at the image centre, vertical field of view in degrees.
     pub fn from_fov(width: usize, height: usize, fov_deg: f32) -> Intrinsics {
         let fy = 0.5 * height as f32 / (0.5 * fov_deg.to_radians()).tan();
-        Intrinsics {
-            width,
-            height,
-            fx: fy,
-            fy,
-            cx: 0.5 * width as f32,
-            cy: 0.5 * height as f32,
-        }
+        Intrinsics { width, height, fx: fy, fy, cx: 0.5 * width as f32, cy: 0.5 * height as f32 }
     }
 
     /// Row-major 3x3 K matrix.
     pub fn matrix(&self) -> [[f32; 3]; 3] {
-        [
-            [self.fx, 0.0, self.cx],
-            [0.0, self.fy, self.cy],
-            [0.0, 0.0, 1.0],
-        ]
+        [[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]]
     }
 }
 
@@ -51,40 +40,24 @@ impl Camera {
     /// A camera at `eye` looking at `target`, world z up.
     pub fn look_at(name: &str, eye: Vector, target: Vector, intrinsics: Intrinsics) -> Camera {
         let f = (target - eye).normalize();
-        let up = if f.cross(Vector::Z).length() < 1e-4 {
-            Vector::X
-        } else {
-            Vector::Z
-        };
+        let up = if f.cross(Vector::Z).length() < 1e-4 { Vector::X } else { Vector::Z };
         let x = f.cross(up).normalize();
         let y = f.cross(x);
         let rot = Rotation::from_mat3(&rapier3d::glamx::Mat3::from_cols(x, y, f));
-        Camera {
-            name: name.to_string(),
-            intrinsics,
-            pose: Pose::from_parts(eye, rot),
-        }
+        Camera { name: name.to_string(), intrinsics, pose: Pose::from_parts(eye, rot) }
     }
 
     /// Unit ray direction (world frame) through the centre of pixel (u, v).
     pub fn ray_dir(&self, u: usize, v: usize) -> Vector {
         let k = &self.intrinsics;
-        let d = Vector::new(
-            (u as f32 + 0.5 - k.cx) / k.fx,
-            (v as f32 + 0.5 - k.cy) / k.fy,
-            1.0,
-        );
+        let d = Vector::new((u as f32 + 0.5 - k.cx) / k.fx, (v as f32 + 0.5 - k.cy) / k.fy, 1.0);
         self.pose.rotation * d.normalize()
     }
 
     /// World point of pixel (u, v) at metric depth `d` (along the optical axis).
     pub fn unproject(&self, u: usize, v: usize, d: f32) -> Vector {
         let k = &self.intrinsics;
-        let p = Vector::new(
-            (u as f32 + 0.5 - k.cx) / k.fx * d,
-            (v as f32 + 0.5 - k.cy) / k.fy * d,
-            d,
-        );
+        let p = Vector::new((u as f32 + 0.5 - k.cx) / k.fx * d, (v as f32 + 0.5 - k.cy) / k.fy * d, d);
         self.pose.transform_point(p)
     }
 
@@ -101,11 +74,7 @@ impl Camera {
         for v in 0..frame.height {
             for u in 0..frame.width {
                 let d = frame.depth[v * frame.width + u];
-                out.push(if d > 0.0 {
-                    self.unproject(u, v, d).to_array()
-                } else {
-                    [f32::NAN; 3]
-                });
+                out.push(if d > 0.0 { self.unproject(u, v, d).to_array() } else { [f32::NAN; 3] });
             }
         }
         out
@@ -153,8 +122,7 @@ impl CameraRig {
         let views = (0..c.views)
             .map(|k| {
                 let a = c.orbit_start_rad + k as f32 * c.orbit_step_rad;
-                let orbit = Pose::from_parts(center, Rotation::from_rotation_z(a))
-                    * Pose::from_translation(-center);
+                let orbit = Pose::from_parts(center, Rotation::from_rotation_z(a)) * Pose::from_translation(-center);
                 let mut cam = front.clone();
                 cam.name = format!("view{k:02}");
                 cam.pose = orbit * front.pose;

@@ -19,18 +19,8 @@ pub struct KeyframeAction {
 }
 
 impl KeyframeAction {
-    pub fn new(
-        position: Vector,
-        rotation: Rotation,
-        gripper_open: bool,
-        ignore_collisions: bool,
-    ) -> Self {
-        KeyframeAction {
-            position,
-            rotation,
-            gripper_open,
-            ignore_collisions,
-        }
+    pub fn new(position: Vector, rotation: Rotation, gripper_open: bool, ignore_collisions: bool) -> Self {
+        KeyframeAction { position, rotation, gripper_open, ignore_collisions }
     }
     pub fn pose(&self) -> Pose {
         Pose::from_parts(self.position, self.rotation)
@@ -102,10 +92,7 @@ impl Executor {
 }
 
 fn slerp_pose(a: &Pose, b: &Pose, s: f32) -> Pose {
-    Pose::from_parts(
-        a.translation.lerp(b.translation, s),
-        a.rotation.slerp(b.rotation, s),
-    )
+    Pose::from_parts(a.translation.lerp(b.translation, s), a.rotation.slerp(b.rotation, s))
 }
 
 fn angle_between(a: Rotation, b: Rotation) -> f32 {
@@ -113,12 +100,7 @@ fn angle_between(a: Rotation, b: Rotation) -> f32 {
 }
 
 /// A path of waypoints from `from` to `to` (the last one is `to`).
-fn plan(
-    world: &World,
-    from: Pose,
-    to: Pose,
-    ignore_collisions: bool,
-) -> Result<Vec<Pose>, ExecError> {
+fn plan(world: &World, from: Pose, to: Pose, ignore_collisions: bool) -> Result<Vec<Pose>, ExecError> {
     if ignore_collisions {
         // Straight through contact with movable things (doors, buttons, objects), but never
         // through fixed geometry: a real arm is stopped by a table or a wall, while our
@@ -126,10 +108,7 @@ fn plan(
         let checker = PathChecker::new(world, &from).fixed_only();
         return match checker.first_hit(&from, &to) {
             None => Ok(vec![to]),
-            Some((obstacle, at)) => Err(ExecError::Blocked {
-                obstacle,
-                at: at.to_array(),
-            }),
+            Some((obstacle, at)) => Err(ExecError::Blocked { obstacle, at: at.to_array() }),
         };
     }
     let checker = PathChecker::new(world, &from);
@@ -140,14 +119,8 @@ fn plan(
     // Lift over: up to a height, across, down; raise the height until the path is free.
     let mut lift = from.translation.z.max(to.translation.z) + 0.05;
     while lift <= WORKSPACE_MAX[2] + 1e-4 {
-        let a = Pose::from_parts(
-            Vector::new(from.translation.x, from.translation.y, lift),
-            from.rotation,
-        );
-        let b = Pose::from_parts(
-            Vector::new(to.translation.x, to.translation.y, lift),
-            to.rotation,
-        );
+        let a = Pose::from_parts(Vector::new(from.translation.x, from.translation.y, lift), from.rotation);
+        let b = Pose::from_parts(Vector::new(to.translation.x, to.translation.y, lift), to.rotation);
         if checker.first_hit(&from, &a).is_none()
             && checker.first_hit(&a, &b).is_none()
             && checker.first_hit(&b, &to).is_none()
@@ -156,10 +129,7 @@ fn plan(
         }
         lift += 0.05;
     }
-    Err(ExecError::Blocked {
-        obstacle: blocked.0,
-        at: blocked.1.to_array(),
-    })
+    Err(ExecError::Blocked { obstacle: blocked.0, at: blocked.1.to_array() })
 }
 
 /// Checks gripper (and grasped-object) poses along a path against the rest of the scene.
@@ -177,20 +147,10 @@ struct PathChecker<'a> {
 impl<'a> PathChecker<'a> {
     fn new(world: &'a World, from: &Pose) -> Self {
         let g = &world.gripper;
-        let mut moving = vec![
-            (
-                Pose::translation(0.0, 0.0, super::gripper::PALM_CENTER_Z),
-                g.palm,
-            ),
-            (Pose::IDENTITY, g.wrist),
-        ];
+        let mut moving =
+            vec![(Pose::translation(0.0, 0.0, super::gripper::PALM_CENTER_Z), g.palm), (Pose::IDENTITY, g.wrist)];
         // the wrist's pose in the gripper frame is what the collider says relative to its parent
-        if let Some(c) = world
-            .physics
-            .colliders
-            .get(g.wrist)
-            .and_then(|c| c.position_wrt_parent())
-        {
+        if let Some(c) = world.physics.colliders.get(g.wrist).and_then(|c| c.position_wrt_parent()) {
             moving[1].0 = *c;
         }
         for i in 0..2 {
@@ -209,13 +169,7 @@ impl<'a> PathChecker<'a> {
                 }
             }
         }
-        let mut checker = PathChecker {
-            world,
-            moving,
-            start_contacts: Vec::new(),
-            excluded_bodies,
-            fixed_only: false,
-        };
+        let mut checker = PathChecker { world, moving, start_contacts: Vec::new(), excluded_bodies, fixed_only: false };
         checker.start_contacts = checker.hits_at(from).into_iter().collect();
         checker
     }
@@ -226,15 +180,10 @@ impl<'a> PathChecker<'a> {
     }
 
     fn hits_at(&self, pose: &Pose) -> Vec<ColliderHandle> {
-        let mut filter = if self.fixed_only {
-            QueryFilter::only_fixed()
-        } else {
-            QueryFilter::default()
-        }
-        .exclude_sensors();
+        let mut filter =
+            if self.fixed_only { QueryFilter::only_fixed() } else { QueryFilter::default() }.exclude_sensors();
         let excluded = &self.excluded_bodies;
-        let pred =
-            |_h: ColliderHandle, c: &Collider| c.parent().is_none_or(|p| !excluded.contains(&p));
+        let pred = |_h: ColliderHandle, c: &Collider| c.parent().is_none_or(|p| !excluded.contains(&p));
         filter = filter.predicate(&pred);
         let qp = self.world.physics.query_pipeline_with_filter(filter);
         let mut out = Vec::new();
@@ -256,16 +205,10 @@ impl<'a> PathChecker<'a> {
         let spacing = self.world.cfg.gripper.check_spacing;
         let dist = (b.translation - a.translation).length();
         let ang = angle_between(a.rotation, b.rotation);
-        let n = ((dist / spacing).max(ang * GRIPPER_REACH / spacing))
-            .ceil()
-            .max(1.0) as usize;
+        let n = ((dist / spacing).max(ang * GRIPPER_REACH / spacing)).ceil().max(1.0) as usize;
         for k in 1..=n {
             let p = slerp_pose(a, b, k as f32 / n as f32);
-            if let Some(h) = self
-                .hits_at(&p)
-                .into_iter()
-                .find(|h| !self.start_contacts.contains(h))
-            {
+            if let Some(h) = self.hits_at(&p).into_iter().find(|h| !self.start_contacts.contains(h)) {
                 let name = self
                     .world
                     .physics
@@ -282,20 +225,13 @@ impl<'a> PathChecker<'a> {
 }
 
 /// Move the palm to `to` with a smoothstep profile at the configured mean speeds.
-fn move_to(
-    world: &mut World,
-    to: Pose,
-    observe: &mut dyn FnMut(&mut World) -> Control,
-) -> ExecOutcome {
+fn move_to(world: &mut World, to: Pose, observe: &mut dyn FnMut(&mut World) -> Control) -> ExecOutcome {
     let from = world.gripper.target;
     let g = &world.cfg.gripper;
     let dt = world.cfg.physics.dt;
     let dist = (to.translation - from.translation).length();
     let ang = angle_between(from.rotation, to.rotation);
-    let n = (dist / (g.linear_speed * dt))
-        .max(ang / (g.angular_speed * dt))
-        .ceil()
-        .max(1.0) as usize;
+    let n = (dist / (g.linear_speed * dt)).max(ang / (g.angular_speed * dt)).ceil().max(1.0) as usize;
     for k in 1..=n {
         let t = k as f32 / n as f32;
         let s = t * t * (3.0 - 2.0 * t);
@@ -309,11 +245,7 @@ fn move_to(
     ExecOutcome::Completed
 }
 
-fn settle(
-    world: &mut World,
-    steps: usize,
-    observe: &mut dyn FnMut(&mut World) -> Control,
-) -> ExecOutcome {
+fn settle(world: &mut World, steps: usize, observe: &mut dyn FnMut(&mut World) -> Control) -> ExecOutcome {
     for _ in 0..steps {
         world.step();
         if observe(world) == Control::Stop {
@@ -327,9 +259,7 @@ fn settle(
 fn finger_contacts(world: &World, opening: f32) -> Vec<ColliderHandle> {
     let g = &world.gripper;
     let pose = g.pose(world);
-    let filter = QueryFilter::default()
-        .exclude_sensors()
-        .exclude_rigid_body(g.body);
+    let filter = QueryFilter::default().exclude_sensors().exclude_rigid_body(g.body);
     let qp = world.physics.query_pipeline_with_filter(filter);
     let mut out = Vec::new();
     for i in 0..2 {
@@ -346,11 +276,7 @@ fn finger_contacts(world: &World, opening: f32) -> Vec<ColliderHandle> {
 }
 
 /// Open or close the gripper (only if the requested state differs, as RLBench's `Discrete`).
-pub fn actuate(
-    world: &mut World,
-    open: bool,
-    observe: &mut dyn FnMut(&mut World) -> Control,
-) -> ExecOutcome {
+pub fn actuate(world: &mut World, open: bool, observe: &mut dyn FnMut(&mut World) -> Control) -> ExecOutcome {
     if world.gripper.open == open {
         return ExecOutcome::Completed;
     }
@@ -380,10 +306,7 @@ pub fn actuate(
             }
             let next = (cur - per_step).max(0.0);
             let before = finger_contacts(world, cur);
-            if finger_contacts(world, next)
-                .iter()
-                .any(|h| !before.contains(h))
-            {
+            if finger_contacts(world, next).iter().any(|h| !before.contains(h)) {
                 break; // the fingers met something: they stop on its surface
             }
             world.gripper.set_opening(&mut world.physics, next);

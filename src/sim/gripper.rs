@@ -51,10 +51,7 @@ pub fn finger_pose(i: usize, opening: f32) -> Pose {
 impl Gripper {
     /// RLBench's home pose: above the middle of the workspace, pointing down.
     pub fn home_pose() -> Pose {
-        Pose::from_parts(
-            Vector::new(0.25, 0.0, 1.3),
-            Rotation::from_rotation_x(std::f32::consts::PI),
-        )
+        Pose::from_parts(Vector::new(0.25, 0.0, 1.3), Rotation::from_rotation_x(std::f32::consts::PI))
     }
 
     pub(crate) fn placeholder() -> Gripper {
@@ -77,8 +74,11 @@ impl Gripper {
         let palm_id = world.add_part(
             body,
             "gripper/palm",
-            ColliderBuilder::cuboid(PALM_HALF[0], PALM_HALF[1], PALM_HALF[2])
-                .translation(Vector::new(0.0, 0.0, PALM_CENTER_Z)),
+            ColliderBuilder::cuboid(PALM_HALF[0], PALM_HALF[1], PALM_HALF[2]).translation(Vector::new(
+                0.0,
+                0.0,
+                PALM_CENTER_Z,
+            )),
             GRIPPER_COLOR,
         );
         let wrist_id = world.add_part(
@@ -105,11 +105,7 @@ impl Gripper {
         let sensor = world.add_sensor(
             body,
             "gripper/grasp_sensor",
-            ColliderBuilder::cuboid(0.012, MAX_OPENING, 0.022).translation(Vector::new(
-                0.0,
-                0.0,
-                FINGER_CENTER_Z,
-            )),
+            ColliderBuilder::cuboid(0.012, MAX_OPENING, 0.022).translation(Vector::new(0.0, 0.0, FINGER_CENTER_Z)),
         );
         Gripper {
             body,
@@ -142,11 +138,7 @@ impl Gripper {
     /// Move the fingers (takes effect at once, no physics step needed for queries).
     pub fn set_opening(&mut self, physics: &mut PhysicsWorld, opening: f32) {
         self.opening = opening.clamp(0.0, MAX_OPENING);
-        let parent = physics
-            .bodies
-            .get(self.body)
-            .map(|b| *b.position())
-            .unwrap_or(Pose::IDENTITY);
+        let parent = physics.bodies.get(self.body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
         for (i, h) in self.fingers.iter().enumerate() {
             if let Some(c) = physics.colliders.get_mut(*h) {
                 let local = finger_pose(i, self.opening);
@@ -167,11 +159,7 @@ impl Gripper {
         if self.grasps.is_empty() {
             return;
         }
-        let pose = physics
-            .bodies
-            .get(self.body)
-            .map(|b| *b.position())
-            .unwrap_or(Pose::IDENTITY);
+        let pose = physics.bodies.get(self.body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY);
         let mut kept = Vec::with_capacity(self.grasps.len());
         for g in self.grasps.drain(..) {
             let actual = physics.bodies.get(g.body).map(|b| b.position().translation);
@@ -192,9 +180,7 @@ impl Gripper {
         let Some(sensor) = world.physics.colliders.get(self.sensor) else {
             return Vec::new();
         };
-        let filter = QueryFilter::default()
-            .exclude_rigid_body(self.body)
-            .exclude_sensors();
+        let filter = QueryFilter::default().exclude_rigid_body(self.body).exclude_sensors();
         let qp = world.physics.query_pipeline_with_filter(filter);
         let mut out: Vec<RigidBodyHandle> = Vec::new();
         for (_, c) in qp.intersect_shape(*sensor.position(), sensor.shape()) {
@@ -214,16 +200,9 @@ impl Gripper {
             return;
         };
         let hold = g.position().inv_mul(o.position());
-        let joint = FixedJointBuilder::new()
-            .local_frame1(hold)
-            .local_frame2(Pose::IDENTITY)
-            .contacts_enabled(false);
+        let joint = FixedJointBuilder::new().local_frame1(hold).local_frame2(Pose::IDENTITY).contacts_enabled(false);
         let handle = physics.insert_impulse_joint(self.body, body, joint);
-        self.grasps.push(Grasp {
-            body,
-            joint: handle,
-            hold,
-        });
+        self.grasps.push(Grasp { body, joint: handle, hold });
     }
 
     /// Release everything held.

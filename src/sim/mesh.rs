@@ -45,38 +45,19 @@ impl Mesh {
     }
 
     pub fn new(vertices: Vec<Vector>, triangles: Vec<[u32; 3]>) -> Mesh {
-        let (lo, hi) = vertices.iter().fold(
-            (Vector::splat(f32::MAX), Vector::splat(f32::MIN)),
-            |(lo, hi), v| (lo.min(*v), hi.max(*v)),
-        );
-        let center = if vertices.is_empty() {
-            Vector::ZERO
-        } else {
-            (lo + hi) * 0.5
-        };
-        let radius = vertices
+        let (lo, hi) = vertices
             .iter()
-            .map(|v| (*v - center).length())
-            .fold(0.0, f32::max);
-        Mesh {
-            vertices,
-            triangles,
-            center,
-            radius,
-        }
+            .fold((Vector::splat(f32::MAX), Vector::splat(f32::MIN)), |(lo, hi), v| (lo.min(*v), hi.max(*v)));
+        let center = if vertices.is_empty() { Vector::ZERO } else { (lo + hi) * 0.5 };
+        let radius = vertices.iter().map(|v| (*v - center).length()).fold(0.0, f32::max);
+        Mesh { vertices, triangles, center, radius }
     }
 
     /// Append `other` transformed by `pose`.
     pub fn append(&mut self, other: &Mesh, pose: &Pose) {
         let base = self.vertices.len() as u32;
-        self.vertices
-            .extend(other.vertices.iter().map(|v| pose.transform_point(*v)));
-        self.triangles.extend(
-            other
-                .triangles
-                .iter()
-                .map(|t| [t[0] + base, t[1] + base, t[2] + base]),
-        );
+        self.vertices.extend(other.vertices.iter().map(|v| pose.transform_point(*v)));
+        self.triangles.extend(other.triangles.iter().map(|t| [t[0] + base, t[1] + base, t[2] + base]));
     }
 }
 
@@ -89,28 +70,19 @@ mod tests {
         let shape = SharedShape::cuboid(0.1, 0.2, 0.3);
         let m = Mesh::of_shape(shape.as_ref()).unwrap();
         assert_eq!(m.triangles.len(), 12);
-        let max = m
-            .vertices
-            .iter()
-            .fold(Vector::splat(-9.0), |a, v| a.max(*v));
+        let max = m.vertices.iter().fold(Vector::splat(-9.0), |a, v| a.max(*v));
         assert!((max - Vector::new(0.1, 0.2, 0.3)).length() < 1e-6);
     }
 
     #[test]
     fn compound_mesh_applies_sub_poses() {
         let shape = SharedShape::compound(vec![
-            (
-                Pose::translation(1.0, 0.0, 0.0),
-                SharedShape::cuboid(0.5, 0.5, 0.5),
-            ),
+            (Pose::translation(1.0, 0.0, 0.0), SharedShape::cuboid(0.5, 0.5, 0.5)),
             (Pose::translation(-1.0, 0.0, 0.0), SharedShape::ball(0.5)),
         ]);
         let m = Mesh::of_shape(shape.as_ref()).unwrap();
         let max_x = m.vertices.iter().map(|v| v.x).fold(f32::MIN, f32::max);
         let min_x = m.vertices.iter().map(|v| v.x).fold(f32::MAX, f32::min);
-        assert!(
-            (max_x - 1.5).abs() < 1e-5 && (min_x + 1.5).abs() < 1e-3,
-            "{min_x} {max_x}"
-        );
+        assert!((max_x - 1.5).abs() < 1e-5 && (min_x + 1.5).abs() < 1e-3, "{min_x} {max_x}");
     }
 }

@@ -61,8 +61,7 @@ impl Renderer {
                 continue;
             }
             self.cam_verts.clear();
-            self.cam_verts
-                .extend(mesh.vertices.iter().map(|v| to_cam.transform_point(*v)));
+            self.cam_verts.extend(mesh.vertices.iter().map(|v| to_cam.transform_point(*v)));
             let seg = (idx + 1) as u16;
             for t in &mesh.triangles {
                 let a = self.cam_verts[t[0] as usize];
@@ -129,13 +128,7 @@ fn clip_near(tri: [Vector; 3]) -> Vec<Vector> {
 }
 
 /// Rasterise one camera-space triangle (all z >= NEAR) with a depth test.
-fn raster_tri(
-    frame: &mut Frame,
-    k: &super::camera::Intrinsics,
-    v: [Vector; 3],
-    seg: u16,
-    color: [u8; 3],
-) {
+fn raster_tri(frame: &mut Frame, k: &super::camera::Intrinsics, v: [Vector; 3], seg: u16, color: [u8; 3]) {
     let w = frame.width;
     let h = frame.height;
     let proj = |p: Vector| (k.fx * p.x / p.z + k.cx, k.fy * p.y / p.z + k.cy, 1.0 / p.z);

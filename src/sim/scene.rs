@@ -13,11 +13,7 @@ pub enum SceneError {
     #[error("unknown skill `{name}`; known: {allowed}")]
     UnknownSkill { name: String, allowed: String },
     #[error("skill `{skill}` has {count} variation(s): variation {variation} does not exist (use 0..{count})")]
-    BadVariation {
-        skill: String,
-        variation: usize,
-        count: usize,
-    },
+    BadVariation { skill: String, variation: usize, count: usize },
 }
 
 /// A scene builder: `(world, rng, variation)`.
@@ -30,20 +26,13 @@ pub struct SceneSpec {
 }
 
 /// Every scene `nbagent render --skill` accepts.
-pub const SCENES: &[SceneSpec] = &[SceneSpec {
-    name: "tabletop",
-    variations: 1,
-    build: build_tabletop,
-}];
+pub const SCENES: &[SceneSpec] = &[SceneSpec { name: "tabletop", variations: 1, build: build_tabletop }];
 
 pub fn lookup(name: &str) -> Result<&'static SceneSpec, SceneError> {
-    SCENES
-        .iter()
-        .find(|s| s.name == name)
-        .ok_or_else(|| SceneError::UnknownSkill {
-            name: name.to_string(),
-            allowed: SCENES.iter().map(|s| s.name).collect::<Vec<_>>().join(", "),
-        })
+    SCENES.iter().find(|s| s.name == name).ok_or_else(|| SceneError::UnknownSkill {
+        name: name.to_string(),
+        allowed: SCENES.iter().map(|s| s.name).collect::<Vec<_>>().join(", "),
+    })
 }
 
 impl SceneSpec {
@@ -56,11 +45,7 @@ impl SceneSpec {
         settle_steps: usize,
     ) -> Result<(), SceneError> {
         if variation >= self.variations {
-            return Err(SceneError::BadVariation {
-                skill: self.name.to_string(),
-                variation,
-                count: self.variations,
-            });
+            return Err(SceneError::BadVariation { skill: self.name.to_string(), variation, count: self.variations });
         }
         (self.build)(world, rng, variation);
         for _ in 0..settle_steps {
@@ -95,10 +80,7 @@ pub fn build_tabletop(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize
         tries += 1;
         let x = rng.random_range(-0.2..0.6);
         let y = rng.random_range(-0.4..0.4);
-        if placed
-            .iter()
-            .any(|&(px, py)| (px - x).powi(2) + (py - y).powi(2) < 0.09f32.powi(2))
-        {
+        if placed.iter().any(|&(px, py)| (px - x).powi(2) + (py - y).powi(2) < 0.09f32.powi(2)) {
             continue;
         }
         let i = placed.len();
@@ -108,22 +90,15 @@ pub fn build_tabletop(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize
         let kind = i % 3;
         let (collider, half_height, name) = match kind {
             0 => {
-                let (hx, hy, hz) = (
-                    rng.random_range(0.01..0.03),
-                    rng.random_range(0.01..0.03),
-                    rng.random_range(0.01..0.04),
-                );
+                let (hx, hy, hz) =
+                    (rng.random_range(0.01..0.03), rng.random_range(0.01..0.03), rng.random_range(0.01..0.04));
                 (ColliderBuilder::cuboid(hx, hy, hz), hz, format!("box{i}"))
             }
             1 => {
                 let (r, hh) = (rng.random_range(0.015..0.03), rng.random_range(0.015..0.05));
                 // parry cylinders are along local y: stand them up
                 (
-                    ColliderBuilder::cylinder(hh, r).rotation(Vector::new(
-                        std::f32::consts::FRAC_PI_2,
-                        0.0,
-                        0.0,
-                    )),
+                    ColliderBuilder::cylinder(hh, r).rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0)),
                     hh,
                     format!("cylinder{i}"),
                 )
@@ -133,16 +108,10 @@ pub fn build_tabletop(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize
                 (ColliderBuilder::ball(r), r, format!("ball{i}"))
             }
         };
-        let pose = Pose::from_parts(
-            Vector::new(x, y, TABLE_TOP_Z + half_height + 0.001),
-            Rotation::from_rotation_z(yaw),
-        );
+        let pose =
+            Pose::from_parts(Vector::new(x, y, TABLE_TOP_Z + half_height + 0.001), Rotation::from_rotation_z(yaw));
         let damping = if kind == 2 { 2.0 } else { 0.0 };
-        let body = world.add_body(
-            RigidBodyBuilder::dynamic()
-                .pose(pose)
-                .angular_damping(damping),
-        );
+        let body = world.add_body(RigidBodyBuilder::dynamic().pose(pose).angular_damping(damping));
         world.add_part(body, &name, collider.density(500.0).friction(0.8), color);
         world.graspable.push(body);
     }

@@ -48,9 +48,7 @@ impl World {
         physics.integration_parameters.num_solver_iterations = cfg.physics.solver_iterations;
         // rapier 0.36 generates contacts up to 2 cm apart by default, and they push: a gripper
         // sliding past a handle 1.9 cm away dragged the door with it. 2 mm keeps contacts honest.
-        physics
-            .integration_parameters
-            .normalized_prediction_distance = 0.002;
+        physics.integration_parameters.normalized_prediction_distance = 0.002;
         let mut world = World {
             physics,
             parts: Vec::new(),
@@ -77,10 +75,7 @@ impl World {
             TABLE_COLOR,
         );
         let leg_h = (TABLE_TOP_Z - 2.0 * th) / 2.0;
-        for (i, (sx, sy)) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)]
-            .iter()
-            .enumerate()
-        {
+        for (i, (sx, sy)) in [(-1.0, -1.0), (-1.0, 1.0), (1.0, -1.0), (1.0, 1.0)].iter().enumerate() {
             world.add_part(
                 table,
                 &format!("table/leg{i}"),
@@ -116,35 +111,18 @@ impl World {
         collider.user_data = id as u128;
         let mesh = Mesh::of_shape(collider.shape());
         let handle = self.physics.insert_collider(collider, Some(body));
-        self.parts.push(Part {
-            name: name.to_string(),
-            color,
-            body,
-            collider: handle,
-            mesh,
-        });
+        self.parts.push(Part { name: name.to_string(), color, body, collider: handle, mesh });
         id
     }
 
     /// Add an invisible sensor volume to `body` (success regions, the grasp sensor).
-    pub fn add_sensor(
-        &mut self,
-        body: RigidBodyHandle,
-        name: &str,
-        collider: impl Into<Collider>,
-    ) -> ColliderHandle {
+    pub fn add_sensor(&mut self, body: RigidBodyHandle, name: &str, collider: impl Into<Collider>) -> ColliderHandle {
         let mut collider: Collider = collider.into();
         collider.set_sensor(true);
         let id = (self.parts.len() + 1) as PartId;
         collider.user_data = id as u128;
         let handle = self.physics.insert_collider(collider, Some(body));
-        self.parts.push(Part {
-            name: name.to_string(),
-            color: [0, 0, 0],
-            body,
-            collider: handle,
-            mesh: None,
-        });
+        self.parts.push(Part { name: name.to_string(), color: [0, 0, 0], body, collider: handle, mesh: None });
         handle
     }
 
@@ -170,26 +148,16 @@ impl World {
     }
 
     pub fn part_by_name(&self, name: &str) -> Option<(PartId, &Part)> {
-        self.parts
-            .iter()
-            .enumerate()
-            .find(|(_, p)| p.name == name)
-            .map(|(i, p)| ((i + 1) as PartId, p))
+        self.parts.iter().enumerate().find(|(_, p)| p.name == name).map(|(i, p)| ((i + 1) as PartId, p))
     }
 
     /// The segmentation table: id -> `object/part` name (index 0 is the background).
     pub fn segmentation_names(&self) -> Vec<String> {
-        std::iter::once("background".to_string())
-            .chain(self.parts.iter().map(|p| p.name.clone()))
-            .collect()
+        std::iter::once("background".to_string()).chain(self.parts.iter().map(|p| p.name.clone())).collect()
     }
 
     pub fn body_pose(&self, body: RigidBodyHandle) -> Pose {
-        self.physics
-            .bodies
-            .get(body)
-            .map(|b| *b.position())
-            .unwrap_or(Pose::IDENTITY)
+        self.physics.bodies.get(body).map(|b| *b.position()).unwrap_or(Pose::IDENTITY)
     }
 
     /// One physics step, with the gripper's kinematic target applied first and grasp slips
@@ -223,18 +191,9 @@ impl World {
         // the palm's next pose may be a few centimetres away
         let aabb = aabb.loosened(0.05);
         let mut sleeping = Vec::new();
-        for (_, c) in self
-            .physics
-            .query_pipeline()
-            .intersect_aabb_conservative(aabb)
-        {
+        for (_, c) in self.physics.query_pipeline().intersect_aabb_conservative(aabb) {
             if let Some(b) = c.parent() {
-                if self
-                    .physics
-                    .bodies
-                    .get(b)
-                    .is_some_and(|rb| rb.is_dynamic() && rb.is_sleeping())
-                {
+                if self.physics.bodies.get(b).is_some_and(|rb| rb.is_dynamic() && rb.is_sleeping()) {
                     sleeping.push(b);
                 }
             }
@@ -249,24 +208,16 @@ impl World {
     /// narrow phase's pair list, which skips pairs between bodies joined with contacts off
     /// (a cap detector riding on its bottle never saw the cap).
     pub fn detected(&self, sensor: ColliderHandle, body: RigidBodyHandle) -> bool {
-        let (Some(s), Some(b)) = (
-            self.physics.colliders.get(sensor),
-            self.physics.bodies.get(body),
-        ) else {
+        let (Some(s), Some(b)) = (self.physics.colliders.get(sensor), self.physics.bodies.get(body)) else {
             return false;
         };
         b.colliders().iter().any(|&ch| {
             ch != sensor
                 && self.physics.colliders.get(ch).is_some_and(|c| {
                     !c.is_sensor()
-                        && rapier3d::parry::query::intersection_test(
-                            s.position(),
-                            s.shape(),
-                            c.position(),
-                            c.shape(),
-                        )
-                        .map(|i| i.intersecting)
-                        .unwrap_or(false)
+                        && rapier3d::parry::query::intersection_test(s.position(), s.shape(), c.position(), c.shape())
+                            .map(|i| i.intersecting)
+                            .unwrap_or(false)
                 })
         })
     }

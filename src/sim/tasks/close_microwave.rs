@@ -11,12 +11,8 @@ use crate::sim::{Pose, Rotation, Vector};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
-const TEMPLATES: [&str; 4] = [
-    "close microwave",
-    "shut the microwave",
-    "close the microwave door",
-    "push the microwave door shut",
-];
+const TEMPLATES: [&str; 4] =
+    ["close microwave", "shut the microwave", "close the microwave door", "push the microwave door shut"];
 /// Door width (along the hinge's normal), hinge position in the base frame.
 const DOOR_W: f32 = 0.32;
 const HINGE: [f32; 3] = [0.16, -0.225, 0.0];
@@ -48,14 +44,8 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     );
     let hinge = Vector::from_array(HINGE);
     // joint axis -z: a positive angle swings the free edge out towards +x (the camera)
-    let door_pose =
-        base * Pose::from_parts(hinge, Rotation::from_axis_angle(-Vector::Z, OPEN_ANGLE));
-    let door = world.add_body(
-        RigidBodyBuilder::dynamic()
-            .pose(door_pose)
-            .angular_damping(2.0)
-            .can_sleep(false),
-    );
+    let door_pose = base * Pose::from_parts(hinge, Rotation::from_axis_angle(-Vector::Z, OPEN_ANGLE));
+    let door = world.add_body(RigidBodyBuilder::dynamic().pose(door_pose).angular_damping(2.0).can_sleep(false));
     world.add_part(
         door,
         "microwave/door",
@@ -67,11 +57,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.add_part(
         door,
         "microwave/door_handle",
-        ColliderBuilder::cuboid(0.012, 0.01, 0.08).translation(Vector::new(
-            0.02,
-            DOOR_W - 0.03,
-            0.14,
-        )),
+        ColliderBuilder::cuboid(0.012, 0.01, 0.08).translation(Vector::new(0.02, DOOR_W - 0.03, 0.14)),
         [150, 150, 150],
     );
     let joint = super::common::revolute_with_friction(
@@ -84,12 +70,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     );
     world.physics.insert_impulse_joint(body, door, joint);
     let start_angle = OPEN_ANGLE;
-    Box::new(CloseMicrowave {
-        base,
-        body,
-        door,
-        start_angle,
-    })
+    Box::new(CloseMicrowave { base, body, door, start_angle })
 }
 
 impl CloseMicrowave {
@@ -102,11 +83,7 @@ impl CloseMicrowave {
         let dir = Vector::new(theta.sin(), theta.cos(), 0.0); // hinge -> free edge
         let normal = Vector::new(theta.cos(), -theta.sin(), 0.0); // outer face
         let r = 0.24;
-        let p = [
-            HINGE[0] + dir.x * r + normal.x * gap,
-            HINGE[1] + dir.y * r + normal.y * gap,
-            0.12,
-        ];
+        let p = [HINGE[0] + dir.x * r + normal.x * gap, HINGE[1] + dir.y * r + normal.y * gap, 0.12];
         let pos = at(&self.base, p);
         let rot = gripper_facing(-Vector::Z, self.base.rotation * dir);
         Pose::from_parts(pos, rot)

@@ -12,15 +12,8 @@ use rapier3d::prelude::*;
 pub fn place_base(rng: &mut ChaCha8Rng, x: (f32, f32), y: (f32, f32), yaw_bound: f32) -> Pose {
     let px = rng.random_range(x.0..=x.1);
     let py = rng.random_range(y.0..=y.1);
-    let yaw = if yaw_bound > 0.0 {
-        rng.random_range(-yaw_bound..=yaw_bound)
-    } else {
-        0.0
-    };
-    Pose::from_parts(
-        Vector::new(px, py, TABLE_TOP_Z),
-        Rotation::from_rotation_z(yaw),
-    )
+    let yaw = if yaw_bound > 0.0 { rng.random_range(-yaw_bound..=yaw_bound) } else { 0.0 };
+    Pose::from_parts(Vector::new(px, py, TABLE_TOP_Z), Rotation::from_rotation_z(yaw))
 }
 
 /// Gripper orientation from its approach direction (local z) and the axis the fingers close
@@ -40,12 +33,7 @@ pub fn top_down(yaw: f32) -> Rotation {
 
 /// Angle of a revolute joint: rotation of `b2` relative to `b1` about `axis` (in `b1`'s frame),
 /// in (-π, π].
-pub fn revolute_angle(
-    world: &World,
-    b1: RigidBodyHandle,
-    b2: RigidBodyHandle,
-    axis: Vector,
-) -> f32 {
+pub fn revolute_angle(world: &World, b1: RigidBodyHandle, b2: RigidBodyHandle, axis: Vector) -> f32 {
     let q = world.body_pose(b1).rotation.inverse() * world.body_pose(b2).rotation;
     let s = Vector::new(q.x, q.y, q.z).dot(axis.normalize());
     let mut a = 2.0 * s.atan2(q.w);
@@ -58,15 +46,8 @@ pub fn revolute_angle(
 }
 
 /// Offset of a prismatic joint: displacement of `b2`'s origin along `axis` (in `b1`'s frame).
-pub fn prismatic_offset(
-    world: &World,
-    b1: RigidBodyHandle,
-    b2: RigidBodyHandle,
-    axis: Vector,
-) -> f32 {
-    let p = world
-        .body_pose(b1)
-        .inverse_transform_point(world.body_pose(b2).translation);
+pub fn prismatic_offset(world: &World, b1: RigidBodyHandle, b2: RigidBodyHandle, axis: Vector) -> f32 {
+    let p = world.body_pose(b1).inverse_transform_point(world.body_pose(b2).translation);
     p.dot(axis.normalize())
 }
 
@@ -142,10 +123,7 @@ pub fn sample_apart(
     let mut best_d = -1.0;
     for _ in 0..200 {
         let p = (rng.random_range(x.0..=x.1), rng.random_range(y.0..=y.1));
-        let d = others
-            .iter()
-            .map(|o| ((o.0 - p.0).powi(2) + (o.1 - p.1).powi(2)).sqrt())
-            .fold(f32::MAX, f32::min);
+        let d = others.iter().map(|o| ((o.0 - p.0).powi(2) + (o.1 - p.1).powi(2)).sqrt()).fold(f32::MAX, f32::min);
         if d >= min_dist {
             return p;
         }
@@ -172,13 +150,7 @@ mod tests {
 
     #[test]
     fn templates_fill_every_placeholder() {
-        let t = fill(
-            &[
-                "open the %s drawer",
-                "grip the %s handle and pull the %s drawer open",
-            ],
-            "top",
-        );
+        let t = fill(&["open the %s drawer", "grip the %s handle and pull the %s drawer open"], "top");
         assert_eq!(t[1], "grip the top handle and pull the top drawer open");
     }
 }
@@ -217,13 +189,9 @@ pub fn grasp_height(top: f32, bottom: f32) -> f32 {
 /// holds still under small loads and turns only while something pushes it (real hinges and
 /// screw caps do; a free joint keeps spinning after a brush and makes success too easy).
 pub fn revolute_with_friction(b: RevoluteJointBuilder, max_torque: f32) -> RevoluteJointBuilder {
-    b.motor_model(MotorModel::ForceBased)
-        .motor_velocity(0.0, 50.0)
-        .motor_max_force(max_torque)
+    b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, 50.0).motor_max_force(max_torque)
 }
 
 pub fn prismatic_with_friction(b: PrismaticJointBuilder, max_force: f32) -> PrismaticJointBuilder {
-    b.motor_model(MotorModel::ForceBased)
-        .motor_velocity(0.0, 200.0)
-        .motor_max_force(max_force)
+    b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, 200.0).motor_max_force(max_force)
 }

@@ -40,18 +40,14 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
     let chicken = world.add_object(
         "chicken",
         base * Pose::from_translation(Vector::new(chicken_xy[0], chicken_xy[1], z + 0.025)),
-        ColliderBuilder::capsule_x(0.035, 0.025)
-            .density(900.0)
-            .friction(0.9),
+        ColliderBuilder::capsule_x(0.035, 0.025).density(900.0).friction(0.9),
         [215, 160, 90],
         true,
     );
     let steak = world.add_object(
         "steak",
         base * Pose::from_translation(Vector::new(steak_xy[0], steak_xy[1], z + 0.012)),
-        ColliderBuilder::cuboid(0.045, 0.032, 0.012)
-            .density(900.0)
-            .friction(0.9),
+        ColliderBuilder::cuboid(0.045, 0.032, 0.012).density(900.0).friction(0.9),
         [150, 40, 35],
         true,
     );
@@ -61,18 +57,8 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         "grill/success",
         ColliderBuilder::cuboid(0.1, 0.1, 0.05).translation(Vector::new(DROP[0], DROP[1], 0.05)),
     );
-    let (meat, half_height) = if variation == 0 {
-        (chicken, 0.025)
-    } else {
-        (steak, 0.012)
-    };
-    Box::new(MeatOffGrill {
-        base,
-        meat,
-        sensor,
-        word: MEATS[variation],
-        half_height,
-    })
+    let (meat, half_height) = if variation == 0 { (chicken, 0.025) } else { (steak, 0.012) };
+    Box::new(MeatOffGrill { base, meat, sensor, word: MEATS[variation], half_height })
 }
 
 impl Task for MeatOffGrill {
@@ -88,10 +74,7 @@ impl Task for MeatOffGrill {
         let m = world.body_pose(self.meat);
         // fingers close across the meat's short side: the grill frame's y axis turned by the meat's yaw
         let rot = top_down(yaw_of(m.rotation));
-        let grasp_z = grasp_height(
-            m.translation.z + self.half_height,
-            m.translation.z - self.half_height,
-        );
+        let grasp_z = grasp_height(m.translation.z + self.half_height, m.translation.z - self.half_height);
         let p = m.translation;
         let drop = at(&self.base, [DROP[0], DROP[1], 0.0]);
         vec![
@@ -99,18 +82,8 @@ impl Task for MeatOffGrill {
             KeyframeAction::new(Vector::new(p.x, p.y, grasp_z), rot, true, false),
             KeyframeAction::new(Vector::new(p.x, p.y, grasp_z), rot, false, false),
             KeyframeAction::new(Vector::new(p.x, p.y, grasp_z + 0.15), rot, false, false),
-            KeyframeAction::new(
-                Vector::new(drop.x, drop.y, grasp_z + 0.1),
-                rot,
-                false,
-                false,
-            ),
-            KeyframeAction::new(
-                Vector::new(drop.x, drop.y, drop.z + self.half_height * 2.0 + 0.03),
-                rot,
-                true,
-                false,
-            ),
+            KeyframeAction::new(Vector::new(drop.x, drop.y, grasp_z + 0.1), rot, false, false),
+            KeyframeAction::new(Vector::new(drop.x, drop.y, drop.z + self.half_height * 2.0 + 0.03), rot, true, false),
         ]
     }
 }

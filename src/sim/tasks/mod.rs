@@ -10,10 +10,12 @@ pub mod common;
 
 pub mod close_microwave;
 pub mod meat_off_grill;
+pub mod open_drawer;
 pub mod open_grill;
 pub mod open_wine_bottle;
 pub mod pick_up_cup;
 pub mod place_wine;
+pub mod put_item_in_drawer;
 pub mod put_knife;
 pub mod stack_wine;
 pub mod take_plate;
@@ -78,65 +80,18 @@ pub struct SkillSpec {
 
 /// Every skill, in suite order and the paper's ID order.
 pub const ALL: &[SkillSpec] = &[
-    skill(
-        "close_microwave",
-        Suite::Kitchen,
-        1,
-        1,
-        2.3,
-        close_microwave::build,
-    ),
-    skill(
-        "meat_off_grill",
-        Suite::Kitchen,
-        2,
-        2,
-        6.0,
-        meat_off_grill::build,
-    ),
+    skill("close_microwave", Suite::Kitchen, 1, 1, 2.3, close_microwave::build),
+    skill("meat_off_grill", Suite::Kitchen, 2, 2, 6.0, meat_off_grill::build),
     skill("open_grill", Suite::Kitchen, 3, 1, 4.5, open_grill::build),
-    skill(
-        "open_wine_bottle",
-        Suite::Kitchen,
-        4,
-        1,
-        3.3,
-        open_wine_bottle::build,
-    ),
-    skill(
-        "pick_up_cup",
-        Suite::Kitchen,
-        5,
-        20,
-        3.8,
-        pick_up_cup::build,
-    ),
+    skill("open_wine_bottle", Suite::Kitchen, 4, 1, 3.3, open_wine_bottle::build),
+    skill("pick_up_cup", Suite::Kitchen, 5, 20, 3.8, pick_up_cup::build),
     skill("turn_tap", Suite::Kitchen, 6, 2, 3.0, turn_tap::build),
-    skill(
-        "place_wine_at_rack_location",
-        Suite::Kitchen,
-        7,
-        3,
-        6.1,
-        place_wine::build,
-    ),
-    skill(
-        "put_knife_on_chopping_board",
-        Suite::Kitchen,
-        8,
-        1,
-        5.1,
-        put_knife::build,
-    ),
+    skill("place_wine_at_rack_location", Suite::Kitchen, 7, 3, 6.1, place_wine::build),
+    skill("put_knife_on_chopping_board", Suite::Kitchen, 8, 1, 5.1, put_knife::build),
     skill("stack_wine", Suite::Kitchen, 9, 1, 7.4, stack_wine::build),
-    skill(
-        "take_plate_off_colored_dish_rack",
-        Suite::Kitchen,
-        10,
-        3,
-        6.3,
-        take_plate::build,
-    ),
+    skill("take_plate_off_colored_dish_rack", Suite::Kitchen, 10, 3, 6.3, take_plate::build),
+    skill("open_drawer", Suite::LivingRoom, 5, 3, 4.8, open_drawer::build),
+    skill("put_item_in_drawer", Suite::LivingRoom, 8, 3, 14.3, put_item_in_drawer::build),
 ];
 
 const fn skill(
@@ -147,23 +102,14 @@ const fn skill(
     paper_keyframes: f32,
     build: BuildTask,
 ) -> SkillSpec {
-    SkillSpec {
-        name,
-        suite,
-        id,
-        variations,
-        paper_keyframes,
-        build,
-    }
+    SkillSpec { name, suite, id, variations, paper_keyframes, build }
 }
 
 pub fn lookup(name: &str) -> Result<&'static SkillSpec, SceneError> {
-    ALL.iter()
-        .find(|s| s.name == name)
-        .ok_or_else(|| SceneError::UnknownSkill {
-            name: name.to_string(),
-            allowed: ALL.iter().map(|s| s.name).collect::<Vec<_>>().join(", "),
-        })
+    ALL.iter().find(|s| s.name == name).ok_or_else(|| SceneError::UnknownSkill {
+        name: name.to_string(),
+        allowed: ALL.iter().map(|s| s.name).collect::<Vec<_>>().join(", "),
+    })
 }
 
 pub fn suite(suite: Suite) -> impl Iterator<Item = &'static SkillSpec> {
@@ -188,18 +134,9 @@ pub struct Episode {
 
 impl SkillSpec {
     /// Build an episode from a seed (scene placement and instruction both follow the seed).
-    pub fn episode(
-        &'static self,
-        cfg: &SimConfig,
-        seed: u64,
-        variation: usize,
-    ) -> Result<Episode, SceneError> {
+    pub fn episode(&'static self, cfg: &SimConfig, seed: u64, variation: usize) -> Result<Episode, SceneError> {
         if variation >= self.variations {
-            return Err(SceneError::BadVariation {
-                skill: self.name.to_string(),
-                variation,
-                count: self.variations,
-            });
+            return Err(SceneError::BadVariation { skill: self.name.to_string(), variation, count: self.variations });
         }
         let mut world = World::new(cfg);
         let mut rng = crate::util::rng_for(seed, &format!("scene/{}/{variation}", self.name));
@@ -210,14 +147,7 @@ impl SkillSpec {
         }
         let all = task.instructions();
         let instruction = all[rng.random_range(0..all.len())].clone();
-        Ok(Episode {
-            world,
-            task,
-            instruction,
-            skill: self,
-            variation,
-            seed,
-        })
+        Ok(Episode { world, task, instruction, skill: self, variation, seed })
     }
 }
 
@@ -287,12 +217,7 @@ impl Episode {
                 }
             }
         }
-        EpisodeResult {
-            success: done,
-            keyframes: executed,
-            steps: self.world.steps - start,
-            error: None,
-        }
+        EpisodeResult { success: done, keyframes: executed, steps: self.world.steps - start, error: None }
     }
 
     /// A random policy: `n` keyframes uniform over the workspace, random rotations, gripper
@@ -346,11 +271,7 @@ mod tests {
                     spec.name
                 );
             }
-            assert!(
-                fails.is_empty(),
-                "{} v{v}: expert failed on {fails:?}",
-                spec.name
-            );
+            assert!(fails.is_empty(), "{} v{v}: expert failed on {fails:?}", spec.name);
         }
     }
 
@@ -393,11 +314,7 @@ mod tests {
             let ep = s.episode(&cfg, 0, 0).unwrap();
             let all = ep.task.instructions();
             assert!(all.contains(&ep.instruction));
-            assert!(
-                all.iter().all(|t| !t.contains("%s")),
-                "{}: unfilled template",
-                s.name
-            );
+            assert!(all.iter().all(|t| !t.contains("%s")), "{}: unfilled template", s.name);
         }
     }
 
@@ -412,10 +329,6 @@ mod tests {
         assert_eq!(a.instruction, b.instruction);
         assert_ne!(a.world.state_bits(), c.world.state_bits());
         // variation 3 is RLBench's fourth colour
-        assert!(
-            a.instruction.contains(common::COLORS[3].0),
-            "{}",
-            a.instruction
-        );
+        assert!(a.instruction.contains(common::COLORS[3].0), "{}", a.instruction);
     }
 }

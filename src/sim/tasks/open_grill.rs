@@ -31,20 +31,13 @@ pub fn grill_body(world: &mut World, base: Pose) -> RigidBodyHandle {
         world,
         "grill",
         base,
-        &[
-            ("stand", [0.04, 0.04, 0.03], [0.0, 0.0, 0.03]),
-            ("bowl", [hx, hy, 0.03], [0.0, 0.0, GRILL_TOP - 0.03]),
-        ],
+        &[("stand", [0.04, 0.04, 0.03], [0.0, 0.0, 0.03]), ("bowl", [hx, hy, 0.03], [0.0, 0.0, GRILL_TOP - 0.03])],
         [40, 40, 45],
     );
     world.add_part(
         body,
         "grill/grate",
-        ColliderBuilder::cuboid(hx - 0.01, hy - 0.01, 0.002).translation(Vector::new(
-            0.0,
-            0.0,
-            GRILL_TOP + 0.002,
-        )),
+        ColliderBuilder::cuboid(hx - 0.01, hy - 0.01, 0.002).translation(Vector::new(0.0, 0.0, GRILL_TOP + 0.002)),
         [120, 120, 125],
     );
     body
@@ -59,20 +52,10 @@ pub struct OpenGrill {
 
 pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<dyn Task> {
     // yaw ±π/2 as RLBench; the handle faces +x at yaw 0
-    let base = place_base(
-        rng,
-        (0.05, 0.25),
-        (-0.15, 0.15),
-        std::f32::consts::FRAC_PI_2,
-    );
+    let base = place_base(rng, (0.05, 0.25), (-0.15, 0.15), std::f32::consts::FRAC_PI_2);
     let body = grill_body(world, base);
     let lid_pose = base * Pose::from_translation(Vector::from_array(HINGE));
-    let lid = world.add_body(
-        RigidBodyBuilder::dynamic()
-            .pose(lid_pose)
-            .angular_damping(1.0)
-            .can_sleep(false),
-    );
+    let lid = world.add_body(RigidBodyBuilder::dynamic().pose(lid_pose).angular_damping(1.0).can_sleep(false));
     world.add_part(
         lid,
         "grill/lid",
@@ -84,20 +67,14 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.add_part(
         lid,
         "grill/handle",
-        ColliderBuilder::cuboid(0.01, 0.07, 0.008)
-            .translation(Vector::from_array(HANDLE))
-            .density(300.0),
+        ColliderBuilder::cuboid(0.01, 0.07, 0.008).translation(Vector::from_array(HANDLE)).density(300.0),
         [170, 170, 175],
     );
     for (i, s) in [-1.0f32, 1.0].iter().enumerate() {
         world.add_part(
             lid,
             &format!("grill/handle_post{i}"),
-            ColliderBuilder::cuboid(0.03, 0.006, 0.006).translation(Vector::new(
-                HANDLE[0] - 0.035,
-                s * 0.06,
-                0.03,
-            )),
+            ColliderBuilder::cuboid(0.03, 0.006, 0.006).translation(Vector::new(HANDLE[0] - 0.035, s * 0.06, 0.03)),
             [170, 170, 175],
         );
     }
@@ -112,12 +89,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         1.0,
     );
     world.physics.insert_impulse_joint(body, lid, joint);
-    Box::new(OpenGrill {
-        base,
-        body,
-        lid,
-        start: 0.0,
-    })
+    Box::new(OpenGrill { base, body, lid, start: 0.0 })
 }
 
 impl OpenGrill {
@@ -132,13 +104,7 @@ impl OpenGrill {
         let p = Vector::from_array(HINGE) + turn * Vector::from_array(HANDLE);
         let approach = turn * -Vector::Z;
         let pos = at(&self.base, p.to_array()) + self.base.rotation * (-approach * lift);
-        Pose::from_parts(
-            pos,
-            gripper_facing(
-                self.base.rotation * approach,
-                self.base.rotation * (turn * Vector::X),
-            ),
-        )
+        Pose::from_parts(pos, gripper_facing(self.base.rotation * approach, self.base.rotation * (turn * Vector::X)))
     }
 }
 

@@ -15,11 +15,8 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
-const TEMPLATES: [&str; 3] = [
-    "open wine bottle",
-    "screw open the wine bottle",
-    "unscrew the bottle cap then remove it from the wine bottle",
-];
+const TEMPLATES: [&str; 3] =
+    ["open wine bottle", "screw open the wine bottle", "unscrew the bottle cap then remove it from the wine bottle"];
 const BODY_R: f32 = 0.035;
 const BODY_H: f32 = 0.2;
 const NECK_R: f32 = 0.014;
@@ -49,9 +46,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.add_part(
         bottle,
         "wine_bottle/body",
-        upright(BODY_H, BODY_R, BODY_H / 2.0)
-            .density(2500.0)
-            .friction(1.0),
+        upright(BODY_H, BODY_R, BODY_H / 2.0).density(2500.0).friction(1.0),
         [30, 90, 40],
     );
     world.add_part(
@@ -62,18 +57,8 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     );
     let top = BODY_H + NECK_H;
     let cap_pose = base * Pose::from_translation(Vector::new(0.0, 0.0, top));
-    let cap = world.add_body(
-        RigidBodyBuilder::dynamic()
-            .pose(cap_pose)
-            .can_sleep(false)
-            .angular_damping(1.0),
-    );
-    world.add_part(
-        cap,
-        "wine_bottle/cap",
-        upright(CAP_H, CAP_R, CAP_H / 2.0 - 0.005).density(800.0),
-        [150, 30, 40],
-    );
+    let cap = world.add_body(RigidBodyBuilder::dynamic().pose(cap_pose).can_sleep(false).angular_damping(1.0));
+    world.add_part(cap, "wine_bottle/cap", upright(CAP_H, CAP_R, CAP_H / 2.0 - 0.005).density(800.0), [150, 30, 40]);
     world.graspable.push(cap);
     let joint = super::common::revolute_with_friction(
         RevoluteJointBuilder::new(Vector::Z)
@@ -86,19 +71,9 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     // only turned; with an impulse joint a random grasp could yank it off without unscrewing
     let joint = world.physics.insert_multibody_joint(bottle, cap, joint);
     // the detector rides on the bottle: knocking the bottle over does not uncap it
-    let detector = world.add_sensor(
-        bottle,
-        "wine_bottle/cap_detector",
-        upright(0.05, 0.03, top + 0.01),
-    );
+    let detector = world.add_sensor(bottle, "wine_bottle/cap_detector", upright(0.05, 0.03, top + 0.01));
     let _ = at;
-    Box::new(OpenWineBottle {
-        bottle,
-        cap,
-        joint,
-        detector,
-        yaw,
-    })
+    Box::new(OpenWineBottle { bottle, cap, joint, detector, yaw })
 }
 
 impl OpenWineBottle {

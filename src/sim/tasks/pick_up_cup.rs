@@ -11,11 +11,7 @@ use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
-const TEMPLATES: [&str; 3] = [
-    "pick up the %s cup",
-    "grasp the %s cup and lift it",
-    "lift the %s cup",
-];
+const TEMPLATES: [&str; 3] = ["pick up the %s cup", "grasp the %s cup and lift it", "lift the %s cup"];
 const CUP_R: f32 = 0.03;
 const CUP_H: f32 = 0.09;
 
@@ -47,11 +43,7 @@ fn add_cup(world: &mut World, name: &str, pos: Vector, color: [u8; 3]) -> RigidB
             &format!("{name}/wall{i}"),
             ColliderBuilder::cuboid(0.003, w, CUP_H / 2.0)
                 .position(Pose::from_parts(
-                    Vector::new(
-                        a.cos() * (CUP_R - 0.003),
-                        a.sin() * (CUP_R - 0.003),
-                        CUP_H / 2.0,
-                    ),
+                    Vector::new(a.cos() * (CUP_R - 0.003), a.sin() * (CUP_R - 0.003), CUP_H / 2.0),
                     Rotation::from_rotation_z(a),
                 ))
                 .density(600.0)
@@ -72,20 +64,9 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
     if other >= variation {
         other += 1;
     }
-    let cup = add_cup(
-        world,
-        "cup1",
-        Vector::new(p1.0, p1.1, TABLE_TOP_Z),
-        rgb8(rgb),
-    );
-    add_cup(
-        world,
-        "cup2",
-        Vector::new(p2.0, p2.1, TABLE_TOP_Z),
-        rgb8(COLORS[other].1),
-    );
-    let sb =
-        world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(p1.0, p1.1, TABLE_TOP_Z)));
+    let cup = add_cup(world, "cup1", Vector::new(p1.0, p1.1, TABLE_TOP_Z), rgb8(rgb));
+    add_cup(world, "cup2", Vector::new(p2.0, p2.1, TABLE_TOP_Z), rgb8(COLORS[other].1));
+    let sb = world.add_body(RigidBodyBuilder::fixed().translation(Vector::new(p1.0, p1.1, TABLE_TOP_Z)));
     let sensor = world.add_sensor(
         sb,
         "cup1/success",
@@ -94,12 +75,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
             .translation(Vector::new(0.0, 0.0, 0.05)),
     );
     let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-    Box::new(PickUpCup {
-        cup,
-        sensor,
-        color: name,
-        yaw,
-    })
+    Box::new(PickUpCup { cup, sensor, color: name, yaw })
 }
 
 impl Task for PickUpCup {

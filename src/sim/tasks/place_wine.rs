@@ -43,28 +43,13 @@ pub fn build_rack(world: &mut World, base: Pose, ys: &[f32]) -> Vec<ColliderHand
             wood,
         );
     };
-    add(
-        world,
-        "floor",
-        [0.065, half_w, RACK_FLOOR / 2.0],
-        [0.0, 0.0, RACK_FLOOR / 2.0],
-    );
-    add(
-        world,
-        "back",
-        [0.005, half_w, WALL_H / 2.0],
-        [-0.065, 0.0, WALL_H / 2.0],
-    );
+    add(world, "floor", [0.065, half_w, RACK_FLOOR / 2.0], [0.0, 0.0, RACK_FLOOR / 2.0]);
+    add(world, "back", [0.005, half_w, WALL_H / 2.0], [-0.065, 0.0, WALL_H / 2.0]);
     let mut walls: Vec<f32> = ys.iter().flat_map(|y| [y - 0.05, y + 0.05]).collect();
     walls.sort_by(f32::total_cmp);
     walls.dedup_by(|a, b| (*a - *b).abs() < 1e-4);
     for (i, y) in walls.iter().enumerate() {
-        add(
-            world,
-            &format!("divider{i}"),
-            [0.06, 0.005, (WALL_H - 0.02) / 2.0],
-            [0.0, *y, (WALL_H - 0.02) / 2.0],
-        );
+        add(world, &format!("divider{i}"), [0.06, 0.005, (WALL_H - 0.02) / 2.0], [0.0, *y, (WALL_H - 0.02) / 2.0]);
     }
     ys.iter()
         .enumerate()
@@ -72,11 +57,7 @@ pub fn build_rack(world: &mut World, base: Pose, ys: &[f32]) -> Vec<ColliderHand
             world.add_sensor(
                 body,
                 &format!("wine_rack/success_{i}"),
-                ColliderBuilder::cuboid(0.045, 0.035, 0.04).translation(Vector::new(
-                    0.0,
-                    *y,
-                    RACK_FLOOR + 0.05,
-                )),
+                ColliderBuilder::cuboid(0.045, 0.035, 0.04).translation(Vector::new(0.0, *y, RACK_FLOOR + 0.05)),
             )
         })
         .collect()
@@ -84,8 +65,7 @@ pub fn build_rack(world: &mut World, base: Pose, ys: &[f32]) -> Vec<ColliderHand
 
 /// An upright wine bottle on the table.
 pub fn add_bottle(world: &mut World, x: f32, y: f32) -> RigidBodyHandle {
-    let body =
-        world.add_body(RigidBodyBuilder::dynamic().translation(Vector::new(x, y, TABLE_TOP_Z)));
+    let body = world.add_body(RigidBodyBuilder::dynamic().translation(Vector::new(x, y, TABLE_TOP_Z)));
     let up = Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0);
     world.add_part(
         body,
@@ -136,12 +116,7 @@ pub fn bottle_to_slot(
         KeyframeAction::new(Vector::new(slot.x, slot.y, place_z), rot, true, false),
     ];
     if retreat {
-        out.push(KeyframeAction::new(
-            Vector::new(slot.x, slot.y, carry + 0.05),
-            rot,
-            true,
-            false,
-        ));
+        out.push(KeyframeAction::new(Vector::new(slot.x, slot.y, carry + 0.05), rot, true, false));
     }
     out
 }
@@ -160,12 +135,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
     let rack_xy = (base.translation.x, base.translation.y);
     let (x, y) = sample_apart(rng, (0.15, 0.4), (-0.3, 0.3), &[rack_xy], 0.25);
     let bottle = add_bottle(world, x, y);
-    Box::new(PlaceWine {
-        base,
-        bottle,
-        sensor: sensors[variation],
-        variation,
-    })
+    Box::new(PlaceWine { base, bottle, sensor: sensors[variation], variation })
 }
 
 impl Task for PlaceWine {
@@ -178,12 +148,6 @@ impl Task for PlaceWine {
     }
 
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
-        bottle_to_slot(
-            world,
-            self.bottle,
-            &self.base,
-            SLOT_Y[self.variation],
-            false,
-        )
+        bottle_to_slot(world, self.bottle, &self.base, SLOT_Y[self.variation], false)
     }
 }

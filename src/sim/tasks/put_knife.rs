@@ -37,10 +37,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     let bxy = (block.translation.x, block.translation.y);
     let (x, y) = sample_apart(rng, (-0.05, 0.4), (-0.3, 0.3), &[bxy], 0.3);
     let board_yaw = rng.random_range(-0.5f32..0.5);
-    let board_pose = Pose::from_parts(
-        Vector::new(x, y, TABLE_TOP_Z),
-        Rotation::from_rotation_z(board_yaw),
-    );
+    let board_pose = Pose::from_parts(Vector::new(x, y, TABLE_TOP_Z), Rotation::from_rotation_z(board_yaw));
     // the block: four walls around a slot 2 mm wider than the blade, on a floor
     let (sx, sy) = (BLADE[0] + 0.002, BLADE[1] + 0.003);
     let (ox, oy) = (0.035, 0.04);
@@ -51,31 +48,11 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         "knife_block",
         block,
         &[
-            (
-                "floor",
-                [ox, oy, SLOT_FLOOR / 2.0],
-                [0.0, 0.0, SLOT_FLOOR / 2.0],
-            ),
-            (
-                "front",
-                [(ox - sx) / 2.0, oy, hz],
-                [sx + (ox - sx) / 2.0, 0.0, zc],
-            ),
-            (
-                "back",
-                [(ox - sx) / 2.0, oy, hz],
-                [-(sx + (ox - sx) / 2.0), 0.0, zc],
-            ),
-            (
-                "left",
-                [sx, (oy - sy) / 2.0, hz],
-                [0.0, sy + (oy - sy) / 2.0, zc],
-            ),
-            (
-                "right",
-                [sx, (oy - sy) / 2.0, hz],
-                [0.0, -(sy + (oy - sy) / 2.0), zc],
-            ),
+            ("floor", [ox, oy, SLOT_FLOOR / 2.0], [0.0, 0.0, SLOT_FLOOR / 2.0]),
+            ("front", [(ox - sx) / 2.0, oy, hz], [sx + (ox - sx) / 2.0, 0.0, zc]),
+            ("back", [(ox - sx) / 2.0, oy, hz], [-(sx + (ox - sx) / 2.0), 0.0, zc]),
+            ("left", [sx, (oy - sy) / 2.0, hz], [0.0, sy + (oy - sy) / 2.0, zc]),
+            ("right", [sx, (oy - sy) / 2.0, hz], [0.0, -(sy + (oy - sy) / 2.0), zc]),
         ],
         [110, 70, 40],
     );
@@ -83,18 +60,13 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.add_part(
         board,
         "chopping_board/board",
-        ColliderBuilder::cuboid(BOARD[0], BOARD[1], BOARD[2])
-            .translation(Vector::new(0.0, 0.0, BOARD[2])),
+        ColliderBuilder::cuboid(BOARD[0], BOARD[1], BOARD[2]).translation(Vector::new(0.0, 0.0, BOARD[2])),
         [215, 185, 140],
     );
     let sensor = world.add_sensor(
         board,
         "chopping_board/success",
-        ColliderBuilder::cuboid(BOARD[0], BOARD[1], 0.04).translation(Vector::new(
-            0.0,
-            0.0,
-            2.0 * BOARD[2] + 0.04,
-        )),
+        ColliderBuilder::cuboid(BOARD[0], BOARD[1], 0.04).translation(Vector::new(0.0, 0.0, 2.0 * BOARD[2] + 0.04)),
     );
     // knife body origin at the blade's bottom centre, standing in the slot
     let knife_pose = block * Pose::from_translation(Vector::new(0.0, 0.0, SLOT_FLOOR + 0.001));
@@ -116,12 +88,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         [30, 30, 30],
     );
     world.graspable.push(knife);
-    Box::new(PutKnife {
-        knife,
-        board_pose,
-        sensor,
-        order: OrderedConditions::default(),
-    })
+    Box::new(PutKnife { knife, board_pose, sensor, order: OrderedConditions::default() })
 }
 
 impl Task for PutKnife {
@@ -130,10 +97,7 @@ impl Task for PutKnife {
     }
 
     fn success(&mut self, world: &World) -> bool {
-        let now = [
-            world.detected(self.sensor, self.knife),
-            world.gripper.grasps.is_empty(),
-        ];
+        let now = [world.detected(self.sensor, self.knife), world.gripper.grasps.is_empty()];
         self.order.update(&now)
     }
 
@@ -154,18 +118,8 @@ impl Task for PutKnife {
             KeyframeAction::new(handle_mid + Vector::new(0.0, 0.0, 0.1), rot, true, false),
             KeyframeAction::new(handle_mid, rot, false, false),
             KeyframeAction::new(handle_mid + lift, rot, false, false),
-            KeyframeAction::new(
-                Vector::new(over.x, over.y, board_top + 0.2),
-                flat,
-                false,
-                false,
-            ),
-            KeyframeAction::new(
-                Vector::new(over.x, over.y, board_top + 0.075),
-                flat,
-                true,
-                false,
-            ),
+            KeyframeAction::new(Vector::new(over.x, over.y, board_top + 0.2), flat, false, false),
+            KeyframeAction::new(Vector::new(over.x, over.y, board_top + 0.075), flat, true, false),
         ]
     }
 }

@@ -26,26 +26,11 @@ pub struct StackWine {
 }
 
 pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<dyn Task> {
-    let base = place_base(
-        rng,
-        (-0.15, 0.05),
-        (-0.25, 0.25),
-        std::f32::consts::FRAC_PI_4,
-    );
+    let base = place_base(rng, (-0.15, 0.05), (-0.25, 0.25), std::f32::consts::FRAC_PI_4);
     let sensors = build_rack(world, base, &[0.0]);
-    let (x, y) = sample_apart(
-        rng,
-        (0.15, 0.4),
-        (-0.3, 0.3),
-        &[(base.translation.x, base.translation.y)],
-        0.22,
-    );
+    let (x, y) = sample_apart(rng, (0.15, 0.4), (-0.3, 0.3), &[(base.translation.x, base.translation.y)], 0.22);
     let bottle = add_bottle(world, x, y);
-    Box::new(StackWine {
-        base,
-        bottle,
-        sensor: sensors[0],
-    })
+    Box::new(StackWine { base, bottle, sensor: sensors[0] })
 }
 
 impl Task for StackWine {

@@ -20,11 +20,7 @@ const TEMPLATES: [&str; 6] = [
     "move the plate from the %s rack to the table's surface",
     "lift the plate up off the %s colored rack and drop it onto the table from a considerable height",
 ];
-pub const COLORS: [(&str, [u8; 3]); 3] = [
-    ("black", [25, 25, 25]),
-    ("red", [210, 30, 30]),
-    ("purple", [130, 40, 150]),
-];
+pub const COLORS: [(&str, [u8; 3]); 3] = [("black", [25, 25, 25]), ("red", [210, 30, 30]), ("purple", [130, 40, 150])];
 const SLOT_Y: [f32; 3] = [-0.09, 0.0, 0.09];
 const PLATE_R: f32 = 0.07;
 const PLATE_HALF_T: f32 = 0.005;
@@ -41,21 +37,12 @@ pub struct TakePlate {
 }
 
 pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<dyn Task> {
-    let base = place_base(
-        rng,
-        (-0.15, 0.1),
-        (-0.25, 0.25),
-        std::f32::consts::FRAC_PI_4,
-    );
+    let base = place_base(rng, (-0.15, 0.1), (-0.25, 0.25), std::f32::consts::FRAC_PI_4);
     let body = world.add_body(RigidBodyBuilder::fixed().pose(base));
     world.add_part(
         body,
         "dish_rack/base",
-        ColliderBuilder::cuboid(0.08, 0.15, BASE_T / 2.0).translation(Vector::new(
-            0.0,
-            0.0,
-            BASE_T / 2.0,
-        )),
+        ColliderBuilder::cuboid(0.08, 0.15, BASE_T / 2.0).translation(Vector::new(0.0, 0.0, BASE_T / 2.0)),
         [200, 200, 205],
     );
     let mut order = [0usize, 1, 2];
@@ -67,9 +54,11 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
                 world.add_part(
                     body,
                     &format!("dish_rack/{}_spoke", COLORS[c].0),
-                    ColliderBuilder::cylinder(0.045, 0.004)
-                        .rotation(up)
-                        .translation(Vector::new(x, SLOT_Y[slot] + dy, BASE_T + 0.045)),
+                    ColliderBuilder::cylinder(0.045, 0.004).rotation(up).translation(Vector::new(
+                        x,
+                        SLOT_Y[slot] + dy,
+                        BASE_T + 0.045,
+                    )),
                     COLORS[c].1,
                 );
             }
@@ -77,41 +66,27 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
     }
     let slot = order.iter().position(|&c| c == variation).unwrap_or(0);
     // the disc stands upright in its slot: cylinder axis (local y) across the slot
-    let plate_pose =
-        base * Pose::from_translation(Vector::new(0.0, SLOT_Y[slot], BASE_T + PLATE_R + 0.001));
+    let plate_pose = base * Pose::from_translation(Vector::new(0.0, SLOT_Y[slot], BASE_T + PLATE_R + 0.001));
     let plate = world.add_body(RigidBodyBuilder::dynamic().pose(plate_pose));
     world.add_part(
         plate,
         "plate",
-        ColliderBuilder::cylinder(PLATE_HALF_T, PLATE_R)
-            .density(1500.0)
-            .friction(0.8),
+        ColliderBuilder::cylinder(PLATE_HALF_T, PLATE_R).density(1500.0).friction(0.8),
         [235, 235, 240],
     );
     world.graspable.push(plate);
     let source = world.add_sensor(
         body,
         "dish_rack/success_source",
-        ColliderBuilder::cuboid(0.06, 0.015, 0.05).translation(Vector::new(
-            0.0,
-            SLOT_Y[slot],
-            BASE_T + 0.06,
-        )),
+        ColliderBuilder::cuboid(0.06, 0.015, 0.05).translation(Vector::new(0.0, SLOT_Y[slot], BASE_T + 0.06)),
     );
     let target = world.add_sensor(
         body,
         "table/success_target",
-        ColliderBuilder::cuboid(0.13, 0.16, 0.03)
-            .translation(Vector::new(TARGET[0], TARGET[1], 0.03)),
+        ColliderBuilder::cuboid(0.13, 0.16, 0.03).translation(Vector::new(TARGET[0], TARGET[1], 0.03)),
     );
     let _ = TABLE_TOP_Z;
-    Box::new(TakePlate {
-        base,
-        plate,
-        source,
-        target,
-        color: COLORS[variation].0,
-    })
+    Box::new(TakePlate { base, plate, source, target, color: COLORS[variation].0 })
 }
 
 impl Task for TakePlate {
@@ -138,18 +113,8 @@ impl Task for TakePlate {
             KeyframeAction::new(Vector::new(rim.x, rim.y, z), rot, false, false),
             KeyframeAction::new(Vector::new(rim.x, rim.y, z + lift), rot, false, false),
             KeyframeAction::new(Vector::new(t.x, t.y, z + lift), rot, false, false),
-            KeyframeAction::new(
-                Vector::new(t.x, t.y, t.z + 2.0 * PLATE_R + 0.04),
-                rot,
-                true,
-                false,
-            ),
-            KeyframeAction::new(
-                Vector::new(t.x, t.y, t.z + 2.0 * PLATE_R + 0.12),
-                rot,
-                true,
-                false,
-            ),
+            KeyframeAction::new(Vector::new(t.x, t.y, t.z + 2.0 * PLATE_R + 0.04), rot, true, false),
+            KeyframeAction::new(Vector::new(t.x, t.y, t.z + 2.0 * PLATE_R + 0.12), rot, true, false),
         ]
     }
 }

@@ -10,11 +10,7 @@ use crate::sim::{Pose, Rotation, Vector};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
-const TEMPLATES: [&str; 3] = [
-    "turn %s tap",
-    "rotate the %s tap",
-    "grasp the %s tap and turn it",
-];
+const TEMPLATES: [&str; 3] = ["turn %s tap", "rotate the %s tap", "grasp the %s tap and turn it"];
 pub const SIDES: [&str; 2] = ["left", "right"];
 const HANDLE_Z: f32 = 0.1;
 const SUCCESS_TURN: f32 = 1.57;
@@ -31,10 +27,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         world,
         "tap",
         base,
-        &[
-            ("base", [0.05, 0.16, 0.01], [0.0, 0.0, 0.01]),
-            ("column", [0.02, 0.02, 0.06], [-0.02, 0.0, 0.07]),
-        ],
+        &[("base", [0.05, 0.16, 0.01], [0.0, 0.0, 0.01]), ("column", [0.02, 0.02, 0.06], [-0.02, 0.0, 0.07])],
         [200, 200, 210],
     );
     world.add_part(
@@ -64,9 +57,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         world.add_part(
             h,
             &format!("tap/{}_handle", SIDES[i]),
-            ColliderBuilder::cuboid(0.045, 0.01, 0.012)
-                .translation(Vector::new(0.0, 0.0, 0.012))
-                .density(500.0),
+            ColliderBuilder::cuboid(0.045, 0.01, 0.012).translation(Vector::new(0.0, 0.0, 0.012)).density(500.0),
             if i == 0 { [60, 90, 200] } else { [200, 60, 60] },
         );
         world.graspable.push(h);
@@ -82,11 +73,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         handles.push(h);
     }
     let _ = (at, Rotation::IDENTITY);
-    Box::new(TurnTap {
-        body,
-        handle: handles[variation],
-        side: SIDES[variation],
-    })
+    Box::new(TurnTap { body, handle: handles[variation], side: SIDES[variation] })
 }
 
 impl Task for TurnTap {
