@@ -159,6 +159,11 @@ impl<'a> PathChecker<'a> {
         let mut excluded_bodies = vec![g.body];
         for grasp in &g.grasps {
             excluded_bodies.push(grasp.body);
+            // an articulated part (a door, a drawer) moves along its joint, and its joint
+            // partners are allowed to touch it: only free objects are carried as obstacles
+            if is_articulated(world, grasp.body) {
+                continue;
+            }
             if let Some(b) = world.physics.bodies.get(grasp.body) {
                 for &ch in b.colliders() {
                     if let Some(c) = world.physics.colliders.get(ch) {
@@ -222,6 +227,13 @@ impl<'a> PathChecker<'a> {
         }
         None
     }
+}
+
+/// Is `body` joined to anything but the gripper (an articulated part rather than a free object)?
+fn is_articulated(world: &World, body: RigidBodyHandle) -> bool {
+    let g = world.gripper.body;
+    world.physics.impulse_joints.attached_joints(body).any(|(a, b, _, _)| a != g && b != g)
+        || world.physics.multibody_joints.attached_joints(body).next().is_some()
 }
 
 /// Move the palm to `to` with a smoothstep profile at the configured mean speeds.

@@ -8,13 +8,17 @@
 
 pub mod common;
 
+pub mod close_door;
+pub mod close_laptop_lid;
 pub mod close_microwave;
+pub mod lamp_on;
 pub mod meat_off_grill;
 pub mod open_drawer;
 pub mod open_grill;
 pub mod open_wine_bottle;
 pub mod pick_up_cup;
 pub mod place_wine;
+pub mod push_buttons;
 pub mod put_item_in_drawer;
 pub mod put_knife;
 pub mod stack_wine;
@@ -90,7 +94,11 @@ pub const ALL: &[SkillSpec] = &[
     skill("put_knife_on_chopping_board", Suite::Kitchen, 8, 1, 5.1, put_knife::build),
     skill("stack_wine", Suite::Kitchen, 9, 1, 7.4, stack_wine::build),
     skill("take_plate_off_colored_dish_rack", Suite::Kitchen, 10, 3, 6.3, take_plate::build),
+    skill("close_door", Suite::LivingRoom, 1, 1, 4.8, close_door::build),
+    skill("close_laptop_lid", Suite::LivingRoom, 2, 1, 6.0, close_laptop_lid::build),
+    skill("lamp_on", Suite::LivingRoom, 4, 1, 3.5, lamp_on::build),
     skill("open_drawer", Suite::LivingRoom, 5, 3, 4.8, open_drawer::build),
+    skill("push_buttons", Suite::LivingRoom, 7, push_buttons::VARIATIONS, 4.8, push_buttons::build),
     skill("put_item_in_drawer", Suite::LivingRoom, 8, 3, 14.3, put_item_in_drawer::build),
 ];
 
