@@ -15,14 +15,17 @@ pub mod lamp_on;
 pub mod meat_off_grill;
 pub mod open_drawer;
 pub mod open_grill;
+pub mod open_window;
 pub mod open_wine_bottle;
 pub mod pick_up_cup;
 pub mod place_wine;
 pub mod push_buttons;
 pub mod put_item_in_drawer;
 pub mod put_knife;
+pub mod put_rubbish_in_bin;
 pub mod stack_wine;
 pub mod take_plate;
+pub mod take_usb_out;
 pub mod turn_tap;
 
 use super::executor::{Control, ExecError, Executor, KeyframeAction};
@@ -98,8 +101,11 @@ pub const ALL: &[SkillSpec] = &[
     skill("close_laptop_lid", Suite::LivingRoom, 2, 1, 6.0, close_laptop_lid::build),
     skill("lamp_on", Suite::LivingRoom, 4, 1, 3.5, lamp_on::build),
     skill("open_drawer", Suite::LivingRoom, 5, 3, 4.8, open_drawer::build),
+    skill("open_window", Suite::LivingRoom, 6, 1, 6.0, open_window::build),
     skill("push_buttons", Suite::LivingRoom, 7, push_buttons::VARIATIONS, 4.8, push_buttons::build),
     skill("put_item_in_drawer", Suite::LivingRoom, 8, 3, 14.3, put_item_in_drawer::build),
+    skill("put_rubbish_in_bin", Suite::LivingRoom, 9, 1, 5.0, put_rubbish_in_bin::build),
+    skill("take_usb_out_of_computer", Suite::LivingRoom, 11, 1, 3.3, take_usb_out::build),
 ];
 
 const fn skill(
