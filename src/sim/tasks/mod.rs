@@ -11,6 +11,7 @@ pub mod common;
 pub mod close_door;
 pub mod close_laptop_lid;
 pub mod close_microwave;
+pub mod hang_frame;
 pub mod lamp_on;
 pub mod meat_off_grill;
 pub mod open_drawer;
@@ -99,6 +100,7 @@ pub const ALL: &[SkillSpec] = &[
     skill("take_plate_off_colored_dish_rack", Suite::Kitchen, 10, 3, 6.3, take_plate::build),
     skill("close_door", Suite::LivingRoom, 1, 1, 4.8, close_door::build),
     skill("close_laptop_lid", Suite::LivingRoom, 2, 1, 6.0, close_laptop_lid::build),
+    skill("hang_frame_on_hanger", Suite::LivingRoom, 3, 1, 5.3, hang_frame::build),
     skill("lamp_on", Suite::LivingRoom, 4, 1, 3.5, lamp_on::build),
     skill("open_drawer", Suite::LivingRoom, 5, 3, 4.8, open_drawer::build),
     skill("open_window", Suite::LivingRoom, 6, 1, 6.0, open_window::build),
