@@ -80,7 +80,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
             .local_anchor2(Vector::ZERO)
             .limits([0.0, 100.0f32.to_radians()])
             .contacts_enabled(false),
-        2.0,
+        4.0,
     );
     world.physics.insert_impulse_joint(frame, door, joint);
     Box::new(CloseDoor { base, frame, door, start: open })

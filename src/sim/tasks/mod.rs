@@ -25,9 +25,11 @@ pub mod put_item_in_drawer;
 pub mod put_knife;
 pub mod put_rubbish_in_bin;
 pub mod stack_wine;
+pub mod sweep_to_dustpan;
 pub mod take_plate;
 pub mod take_usb_out;
 pub mod turn_tap;
+pub mod water_plants;
 
 use super::executor::{Control, ExecError, Executor, KeyframeAction};
 use super::scene::SceneError;
@@ -107,7 +109,9 @@ pub const ALL: &[SkillSpec] = &[
     skill("push_buttons", Suite::LivingRoom, 7, push_buttons::VARIATIONS, 4.8, push_buttons::build),
     skill("put_item_in_drawer", Suite::LivingRoom, 8, 3, 14.3, put_item_in_drawer::build),
     skill("put_rubbish_in_bin", Suite::LivingRoom, 9, 1, 5.0, put_rubbish_in_bin::build),
+    skill("sweep_to_dustpan_of_size", Suite::LivingRoom, 10, 2, 6.2, sweep_to_dustpan::build),
     skill("take_usb_out_of_computer", Suite::LivingRoom, 11, 1, 3.3, take_usb_out::build),
+    skill("water_plants", Suite::LivingRoom, 12, 1, 6.3, water_plants::build),
 ];
 
 const fn skill(
@@ -325,6 +329,13 @@ mod tests {
         }
         let variations: usize = kitchen.iter().map(|s| s.variations).sum();
         assert_eq!(variations, 1 + 2 + 1 + 1 + 20 + 2 + 3 + 1 + 1 + 3);
+        let living: Vec<_> = suite(Suite::LivingRoom).collect();
+        assert_eq!(living.len(), 12);
+        for (i, s) in living.iter().enumerate() {
+            assert_eq!(s.id, i + 1, "{} out of the paper's order", s.name);
+        }
+        // the paper's 69 variations over the two suites
+        assert_eq!(ALL.iter().map(|s| s.variations).sum::<usize>(), 69);
         let cfg = SimConfig::default_preset();
         for s in ALL {
             let ep = s.episode(&cfg, 0, 0).unwrap();

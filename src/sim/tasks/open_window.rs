@@ -1,7 +1,9 @@
 //! open_window (Living Room 6): the sash hangs on a vertical hinge and is locked until its
 //! handle has turned more than 80 degrees; success when the sash has opened more than 30
-//! degrees (RLBench: `left_handle_joint` unlocks `left_window_joint`); yaw ±π/4. Expert: grasp
-//! the handle, turn it 90 degrees, swing the sash open along its arc, let go.
+//! degrees (RLBench: `left_handle_joint` unlocks `left_window_joint`); yaw ±π/4. The sash opens
+//! away from the camera. Expert: grasp the handle, turn it 85 degrees, let go, push the sash
+//! open with the closed gripper (holding the handle while swinging the sash made rapier's
+//! joint loop through the gripper blow up now and then).
 
 use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle, revolute_with_friction};
 use super::Task;
@@ -65,7 +67,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         frame,
         sash,
         revolute_with_friction(
-            RevoluteJointBuilder::new(-Vector::Z)
+            RevoluteJointBuilder::new(Vector::Z)
                 .local_anchor1(Vector::from_array(HINGE))
                 .local_anchor2(Vector::ZERO)
                 .limits([0.0, 100.0f32.to_radians()])
@@ -104,7 +106,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         sash,
         handle,
         revolute_with_friction(
-            RevoluteJointBuilder::new(Vector::X)
+            RevoluteJointBuilder::new(-Vector::X)
                 .local_anchor1(Vector::from_array(HUB))
                 .local_anchor2(Vector::ZERO)
                 .limits([0.0, 100.0f32.to_radians()])
@@ -117,20 +119,33 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
 
 impl OpenWindow {
     fn sash_angle(&self, world: &World) -> f32 {
-        revolute_angle(world, self.frame, self.sash, -Vector::Z)
+        revolute_angle(world, self.frame, self.sash, Vector::Z)
     }
 
     fn handle_angle(&self, world: &World) -> f32 {
-        revolute_angle(world, self.sash, self.handle, Vector::X)
+        revolute_angle(world, self.sash, self.handle, -Vector::X)
     }
 
     /// Gripper on the hub with the sash at `theta` and the handle turned by `turn`: approaching
     /// the sash face, fingers closing across the lever (sash y, turned with the handle).
     fn hub_pose(&self, theta: f32, turn: f32, back: f32) -> Pose {
-        let sash = Rotation::from_axis_angle(-Vector::Z, theta);
+        let sash = Rotation::from_rotation_z(theta);
         let p = Vector::from_array(HINGE) + sash * (Vector::from_array(HUB) + Vector::new(back, 0.0, 0.0));
-        let handle = sash * Rotation::from_rotation_x(turn);
+        let handle = sash * Rotation::from_axis_angle(-Vector::X, turn);
         let rot = gripper_facing(self.base.rotation * (sash * -Vector::X), self.base.rotation * (handle * Vector::Y));
+        Pose::from_parts(at(&self.base, p.to_array()), rot)
+    }
+}
+
+impl OpenWindow {
+    /// Closed gripper against the sash's face, above the handle and near the free edge, with
+    /// the sash at `theta`, `gap` m off the face; fingers closing vertically.
+    fn push_pose(&self, theta: f32, gap: f32) -> Pose {
+        let sash = Rotation::from_rotation_z(theta);
+        let p = Vector::from_array(HINGE) + sash * Vector::new(0.012 + gap, SASH_W - 0.03, SASH_H / 2.0 + 0.08);
+        // the approach stays the closed sash's normal: turning with the sash would swing the
+        // wrist into the frame's post
+        let rot = gripper_facing(self.base.rotation * -Vector::X, self.base.rotation * Vector::Z);
         Pose::from_parts(at(&self.base, p.to_array()), rot)
     }
 }
@@ -158,13 +173,14 @@ impl Task for OpenWindow {
         let quarter = 85.0f32.to_radians();
         let k = |p: Pose, open: bool, ignore: bool| KeyframeAction::new(p.translation, p.rotation, open, ignore);
         let d = |x: f32| x.to_radians();
+        // (no separate pre-grasp: the planner brings the open fingers onto the hub)
         vec![
-            k(self.hub_pose(0.0, 0.0, 0.1), true, false),
             k(self.hub_pose(0.0, 0.0, 0.0), false, false),
             k(self.hub_pose(0.0, quarter, 0.0), false, true),
-            k(self.hub_pose(d(25.0), quarter, 0.0), false, true),
-            k(self.hub_pose(d(55.0), quarter, 0.0), false, true),
-            k(self.hub_pose(d(55.0), quarter, 0.0), true, true),
+            k(self.hub_pose(0.0, quarter, 0.0), true, true),
+            k(self.hub_pose(0.0, quarter, 0.07), true, false),
+            k(self.push_pose(0.0, 0.04), false, false),
+            k(self.push_pose(d(50.0), 0.025), false, true),
         ]
     }
 }
