@@ -8,3 +8,4 @@ pub mod config;
 pub mod sim;
 pub mod util;
 pub mod viz;
+pub mod voxel;

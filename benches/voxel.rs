@@ -1,0 +1,46 @@
+//! Voxelising one 128x128 front-camera frame of a typical scene (16,384 points) into 32^3 and
+//! 100^3 grids. `cargo bench --bench voxel`. Peer (stack-notes): numpy's best scatter-mean,
+//! 2.7 ms into 32^3 and 3.9 ms into 100^3 on this machine.
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use nbagent::config::SimConfig;
+use nbagent::sim::{scene, CameraRig, Frame, Renderer, World};
+use nbagent::voxel::{GridSpec, VoxelGrid};
+use std::hint::black_box;
+
+fn front_cloud() -> (Vec<[f32; 3]>, Vec<u8>) {
+    let cfg = SimConfig::default_preset();
+    let mut world = World::new(&cfg);
+    let spec = scene::lookup("tabletop").expect("tabletop scene");
+    spec.build_into(&mut world, &mut nbagent::util::rng_for(0, "bench"), 0, 60).expect("builds");
+    let rig = CameraRig::from_config(&cfg.cameras);
+    let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
+    Renderer::new().render(&world, &rig.front, &mut frame);
+    (rig.front.world_points(&frame), frame.rgb.clone())
+}
+
+fn voxelize(c: &mut Criterion) {
+    let (points, rgb) = front_cloud();
+    let mut g = c.benchmark_group("voxelize");
+    g.throughput(Throughput::Elements(points.len() as u64));
+    for size in [32usize, 100] {
+        let mut grid = VoxelGrid::new(GridSpec::rlbench(size).expect("grid"));
+        grid.voxelize(&points, &rgb).expect("voxelizes");
+        eprintln!(
+            "{size}^3: {} of {} points land in {} voxels",
+            points.iter().filter(|p| !p[0].is_nan()).count(),
+            points.len(),
+            grid.occupied()
+        );
+        g.bench_function(format!("front_128x128_into_{size}^3"), |b| {
+            b.iter(|| {
+                let out = grid.voxelize(&points, &rgb).expect("voxelizes");
+                black_box(out.len());
+            })
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, voxelize);
+criterion_main!(benches);
