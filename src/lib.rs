@@ -5,6 +5,7 @@
 
 pub mod cli;
 pub mod config;
+pub mod data;
 pub mod sim;
 pub mod util;
 pub mod viz;

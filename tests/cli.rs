@@ -94,3 +94,44 @@ fn unknown_flag_is_a_usage_error() {
     let o = nbagent(&["render", "--skill", "tabletop", "--bogus"], dir.path());
     assert_eq!(o.status.code(), Some(2));
 }
+
+#[test]
+fn demos_write_episode_files_and_keep_good_ones() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("data");
+    let args =
+        ["demos", "--suite", "kitchen", "--skills", "pick_up_cup", "--episodes", "2", "--out", out.to_str().unwrap()];
+    let o = nbagent(&args, dir.path());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let ep0 = out.join("kitchen/pick_up_cup/train/ep_0000.safetensors");
+    let ep1 = out.join("kitchen/pick_up_cup/train/ep_0001.safetensors");
+    assert!(ep0.is_file() && ep1.is_file());
+    let index: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("kitchen/index_train.json")).unwrap()).unwrap();
+    assert_eq!(index.as_array().unwrap().len(), 2);
+    assert!(index[0]["bytes"].as_u64().unwrap() > 10_000);
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(stdout.contains("bytes per episode") && stdout.contains("2 episodes"), "{stdout}");
+    // a truncated file (an interrupted writer that did not go through the atomic rename) is
+    // recorded again; the good one is kept
+    let good = std::fs::read(&ep1).unwrap();
+    let bytes = std::fs::read(&ep0).unwrap();
+    std::fs::write(&ep0, &bytes[..bytes.len() / 3]).unwrap();
+    let o = nbagent(&args, dir.path());
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(stdout.contains("1 kept from an earlier run"), "{stdout}");
+    assert_eq!(std::fs::read(&ep0).unwrap(), bytes, "re-recorded bit for bit");
+    assert_eq!(std::fs::read(&ep1).unwrap(), good);
+}
+
+#[test]
+fn demos_reject_an_unknown_suite_and_split() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = nbagent(&["demos", "--suite", "garage"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("unknown suite `garage`"), "{}", stderr(&o));
+    let o = nbagent(&["demos", "--suite", "kitchen", "--split", "val"], dir.path());
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("unknown split `val`"), "{}", stderr(&o));
+}

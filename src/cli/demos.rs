@@ -3,6 +3,8 @@
 //! success over many seeds of every variation and prints the table.
 
 use crate::config::SimConfig;
+use crate::data::record::record_expert;
+use crate::data::Episode;
 use crate::sim::tasks::{self, EpisodeResult, SkillSpec, Suite};
 use anyhow::{bail, Context};
 use std::path::PathBuf;
@@ -37,6 +39,9 @@ pub struct DemosArgs {
     /// Simulator config (TOML); the built-in `configs/sim.toml` when absent.
     #[arg(long)]
     pub sim_config: Option<PathBuf>,
+    /// Data directory: episodes go to `<out>/<suite>/<skill>/<split>/ep_NNNN.safetensors`.
+    #[arg(long, default_value = "data")]
+    pub out: PathBuf,
 }
 
 /// First seed of each split; the ranges never overlap for any realistic episode count.
@@ -70,14 +75,8 @@ pub fn select_skills(suite: &str, skills: Option<&str>) -> anyhow::Result<Vec<&'
     }
 }
 
-/// Run `jobs` on `threads` workers, keeping the input order.
-fn run_parallel<T: Send>(
-    jobs: Vec<(&'static SkillSpec, usize, u64)>,
-    threads: usize,
-    cfg: &SimConfig,
-    f: fn(&'static SkillSpec, &SimConfig, usize, u64) -> T,
-) -> Vec<T> {
-    let n = jobs.len();
+/// Run `f(i)` for i in 0..n on `threads` workers, keeping the order.
+fn parallel_map<T: Send>(n: usize, threads: usize, f: &(dyn Fn(usize) -> T + Sync)) -> Vec<T> {
     let next = std::sync::atomic::AtomicUsize::new(0);
     let results: Vec<std::sync::Mutex<Option<T>>> = (0..n).map(|_| std::sync::Mutex::new(None)).collect();
     std::thread::scope(|s| {
@@ -87,8 +86,7 @@ fn run_parallel<T: Send>(
                 if i >= n {
                     break;
                 }
-                let (spec, v, seed) = jobs[i];
-                let r = f(spec, cfg, v, seed);
+                let r = f(i);
                 if let Ok(mut slot) = results[i].lock() {
                     *slot = Some(r);
                 }
@@ -96,6 +94,18 @@ fn run_parallel<T: Send>(
         }
     });
     results.into_iter().filter_map(|m| m.into_inner().ok().flatten()).collect()
+}
+
+fn run_parallel<T: Send>(
+    jobs: Vec<(&'static SkillSpec, usize, u64)>,
+    threads: usize,
+    cfg: &SimConfig,
+    f: fn(&'static SkillSpec, &SimConfig, usize, u64) -> T,
+) -> Vec<T> {
+    parallel_map(jobs.len(), threads, &|i| {
+        let (spec, v, seed) = jobs[i];
+        f(spec, cfg, v, seed)
+    })
 }
 
 fn expert_episode(spec: &'static SkillSpec, cfg: &SimConfig, v: usize, seed: u64) -> (EpisodeResult, String) {
@@ -206,34 +216,123 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
         eprintln!("{} episodes in {:.1} s on {threads} threads", results.len(), t0.elapsed().as_secs_f32());
         return Ok(if all_ok { 0 } else { 1 });
     }
+    record(&a, &cfg, &specs, base, threads)
+}
+
+/// One recorded (or found) episode file.
+#[derive(serde::Serialize)]
+struct IndexEntry {
+    skill: &'static str,
+    split: String,
+    variation: usize,
+    seed: u64,
+    file: String,
+    success: bool,
+    expert_keyframes: usize,
+    keyframes: usize,
+    steps: usize,
+    bytes: u64,
+    instruction: String,
+}
+
+fn record(
+    a: &DemosArgs,
+    cfg: &SimConfig,
+    specs: &[&'static SkillSpec],
+    base: u64,
+    threads: usize,
+) -> anyhow::Result<i32> {
+    let suite = specs[0].suite.name();
     let mut jobs = Vec::new();
-    for s in &specs {
+    for s in specs {
         for e in 0..a.episodes {
-            jobs.push((*s, e % s.variations, base + e as u64));
+            let path = a.out.join(suite).join(s.name).join(&a.split).join(format!("ep_{e:04}.safetensors"));
+            jobs.push((*s, e % s.variations, base + e as u64, path));
         }
     }
-    let results = run_parallel(jobs.clone(), threads, &cfg, expert_episode);
-    let mut failed = 0;
-    for ((spec, v, seed), (r, instruction)) in jobs.iter().zip(&results) {
-        failed += usize::from(!r.success);
+    let t0 = std::time::Instant::now();
+    let results = parallel_map(jobs.len(), threads, &|i| -> anyhow::Result<(IndexEntry, bool)> {
+        let (spec, v, seed, path) = &jobs[i];
+        let file = path.display().to_string();
+        // a file that reads back whole is kept: re-running `demos` only fills the gaps
+        if let Ok(ep) = Episode::read(path) {
+            if ep.skill == spec.name && ep.seed == *seed && ep.variation == *v {
+                let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+                let entry = IndexEntry {
+                    skill: spec.name,
+                    split: a.split.clone(),
+                    variation: *v,
+                    seed: *seed,
+                    file,
+                    success: ep.success,
+                    expert_keyframes: 0,
+                    keyframes: ep.keyframes.len(),
+                    steps: ep.states.len(),
+                    bytes,
+                    instruction: ep.instruction,
+                };
+                return Ok((entry, true));
+            }
+        }
+        let (ep, r) = record_expert(spec, cfg, *seed, *v)?;
+        let bytes = ep.write(path)?;
+        let entry = IndexEntry {
+            skill: spec.name,
+            split: a.split.clone(),
+            variation: *v,
+            seed: *seed,
+            file,
+            success: r.success,
+            expert_keyframes: r.keyframes,
+            keyframes: ep.keyframes.len(),
+            steps: ep.states.len(),
+            bytes,
+            instruction: ep.instruction,
+        };
+        Ok((entry, false))
+    });
+    let mut entries = Vec::new();
+    let mut skipped = 0;
+    for r in results {
+        let (e, existed) = r?;
+        skipped += usize::from(existed);
         println!(
-            "{} v{v} seed {seed}: {} in {} keyframes, {} steps: \"{instruction}\"{}",
-            spec.name,
-            if r.success { "success" } else { "FAILED" },
-            r.keyframes,
-            r.steps,
-            r.error.as_ref().map(|e| format!(" ({e})")).unwrap_or_default()
+            "{}: {} v{} seed {}, {} steps, {} keyframes, {} bytes{}: \"{}\"",
+            e.file,
+            if e.success { "success" } else { "FAILED" },
+            e.variation,
+            e.seed,
+            e.steps,
+            e.keyframes,
+            e.bytes,
+            if existed { " (kept)" } else { "" },
+            e.instruction
         );
+        entries.push(e);
     }
-    println!("| skill | expert success | mean keyframes (paper) |");
-    println!("|---|---|---|");
-    for s in &specs {
-        let mine: Vec<_> =
-            jobs.iter().zip(&results).filter(|((j, _, _), _)| j.name == s.name).map(|(_, r)| &r.0).collect();
-        let ok = mine.iter().filter(|r| r.success).count();
-        let kf = mine.iter().map(|r| r.keyframes).sum::<usize>() as f32 / mine.len().max(1) as f32;
-        println!("| {} | {ok}/{} | {kf:.1} ({:.1}) |", s.name, mine.len(), s.paper_keyframes);
+    println!("| skill | expert success | keyframes by PerAct's rule (paper's Avg. Kf) | bytes per episode |");
+    println!("|---|---|---|---|");
+    for s in specs {
+        let mine: Vec<_> = entries.iter().filter(|e| e.skill == s.name).collect();
+        let n = mine.len().max(1) as f32;
+        let ok = mine.iter().filter(|e| e.success).count();
+        let kf = mine.iter().map(|e| e.keyframes).sum::<usize>() as f32 / n;
+        let bytes = mine.iter().map(|e| e.bytes).sum::<u64>() as f32 / n;
+        println!("| {} | {ok}/{} | {kf:.1} ({:.1}) | {:.0} |", s.name, mine.len(), s.paper_keyframes, bytes);
     }
-    eprintln!("{} episodes, {} failed", results.len(), failed);
+    let total: u64 = entries.iter().map(|e| e.bytes).sum();
+    let index = a.out.join(suite).join(format!("index_{}.json", a.split));
+    crate::util::write_atomic(&index, serde_json::to_string_pretty(&entries)?.as_bytes())
+        .with_context(|| format!("cannot write {}", index.display()))?;
+    println!(
+        "{suite} {}: {} episodes, {} bytes ({:.1} MB), {} kept from an earlier run; index {}",
+        a.split,
+        entries.len(),
+        total,
+        total as f64 / 1e6,
+        skipped,
+        index.display()
+    );
+    eprintln!("{:.1} s on {threads} threads", t0.elapsed().as_secs_f32());
     Ok(0)
 }

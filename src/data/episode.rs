@@ -1,0 +1,365 @@
+//! One demonstration on disk: a safetensors file holding the per-step gripper track, the
+//! discovered keyframes and the front camera's RGB, depth and segmentation at every frame the
+//! training pairs need (start frames every 0.5 s and every keyframe), with a JSON-able
+//! header in the safetensors metadata (skill, variation, seed, instruction, format version).
+//!
+//! Writing is atomic (temporary file + rename); reading checks the format version, every
+//! tensor's presence, dtype and shape, and names the file in every error.
+//!
+//! Not stored yet: the 21 NeRF views (they come with the SSR issue; at 128x128 they would be
+//! ~3 MB a frame).
+
+use super::keyframes::GripperState;
+use crate::sim::{Rotation, Vector};
+use safetensors::tensor::{Dtype, TensorView};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT_VERSION: &str = "nbagent-episode-1";
+/// PerAct's `demo_augmentation_every_n = 10` counts RLBench observations, recorded at 20 Hz;
+/// our physics runs at 120 Hz, so training pairs also start every 60 physics steps (0.5 s).
+pub const START_EVERY: usize = 60;
+
+#[derive(Debug, thiserror::Error)]
+pub enum DataError {
+    #[error("cannot read episode file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("cannot write episode file {path}: {source}")]
+    Write {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("episode file {path} is corrupt or truncated: {reason}")]
+    Corrupt { path: PathBuf, reason: String },
+    #[error("episode file {path} has format `{found}`, this build reads `{expected}`: re-run `nbagent demos`")]
+    Version { path: PathBuf, found: String, expected: String },
+}
+
+const HEADER_KEY: &str = "nbagent";
+
+/// The episode's header, stored as JSON in the file's metadata.
+#[derive(serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Header {
+    format: String,
+    skill: String,
+    suite: String,
+    variation: usize,
+    seed: u64,
+    instruction: String,
+    success: bool,
+    segmentation: Vec<String>,
+}
+
+/// Front-camera images at the recorded frames.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frames {
+    pub width: usize,
+    pub height: usize,
+    /// Physics step of each frame.
+    pub steps: Vec<usize>,
+    /// `[F, H, W, 3]`.
+    pub rgb: Vec<u8>,
+    /// `[F, H, W]`, metres along the optical axis, 0 = no surface.
+    pub depth: Vec<f32>,
+    /// `[F, H, W]` segmentation ids.
+    pub seg: Vec<u16>,
+    /// Row-major K (3x3) and camera-to-world pose (4x4, column-major as glam's `Mat4`).
+    pub intrinsics: [f32; 9],
+    pub extrinsics: [f32; 16],
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct Episode {
+    pub skill: String,
+    pub suite: String,
+    pub variation: usize,
+    pub seed: u64,
+    pub instruction: String,
+    pub success: bool,
+    /// Names of the segmentation ids (index 0 is the background).
+    pub segmentation: Vec<String>,
+    pub states: Vec<GripperState>,
+    pub keyframes: Vec<usize>,
+    pub frames: Frames,
+}
+
+/// The frames the training pairs need: every `START_EVERY` steps and every keyframe.
+pub fn needed_frames(steps: usize, keyframes: &[usize]) -> Vec<usize> {
+    let mut f: Vec<usize> = (0..steps).step_by(START_EVERY).chain(keyframes.iter().copied()).collect();
+    f.sort_unstable();
+    f.dedup();
+    f
+}
+
+/// Little-endian bytes of plain numbers (safetensors' byte order).
+trait LeBytes: Copy {
+    fn extend_le(self, out: &mut Vec<u8>);
+}
+impl LeBytes for f32 {
+    fn extend_le(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+impl LeBytes for i64 {
+    fn extend_le(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+impl LeBytes for u16 {
+    fn extend_le(self, out: &mut Vec<u8>) {
+        out.extend_from_slice(&self.to_le_bytes());
+    }
+}
+fn le<T: LeBytes>(v: &[T]) -> Vec<u8> {
+    let mut out = Vec::with_capacity(std::mem::size_of_val(v));
+    for x in v {
+        x.extend_le(&mut out);
+    }
+    out
+}
+
+impl Episode {
+    pub fn to_bytes(&self) -> Result<Vec<u8>, safetensors::SafeTensorError> {
+        let n = self.states.len();
+        let pose: Vec<f32> = self
+            .states
+            .iter()
+            .flat_map(|s| {
+                let q = s.rotation;
+                [s.position.x, s.position.y, s.position.z, q.x, q.y, q.z, q.w]
+            })
+            .collect();
+        let open: Vec<f32> = self.states.iter().map(|s| s.open_amount).collect();
+        let ignore: Vec<u8> = self.states.iter().map(|s| s.ignore_collisions as u8).collect();
+        let keys: Vec<i64> = self.keyframes.iter().map(|&k| k as i64).collect();
+        let f = &self.frames;
+        let steps: Vec<i64> = f.steps.iter().map(|&k| k as i64).collect();
+        let nf = f.steps.len();
+        let (h, w) = (f.height, f.width);
+        let (pose, open, keys, steps) = (le(&pose), le(&open), le(&keys), le(&steps));
+        let (depth, seg, intr, extr) = (le(&f.depth), le(&f.seg), le(&f.intrinsics), le(&f.extrinsics));
+        let tensors: Vec<(&str, TensorView)> = vec![
+            ("gripper_pose", TensorView::new(Dtype::F32, vec![n, 7], &pose)?),
+            ("gripper_open_amount", TensorView::new(Dtype::F32, vec![n], &open)?),
+            ("ignore_collisions", TensorView::new(Dtype::U8, vec![n], &ignore)?),
+            ("keyframes", TensorView::new(Dtype::I64, vec![self.keyframes.len()], &keys)?),
+            ("frame_steps", TensorView::new(Dtype::I64, vec![nf], &steps)?),
+            ("front_rgb", TensorView::new(Dtype::U8, vec![nf, h, w, 3], &f.rgb)?),
+            ("front_depth", TensorView::new(Dtype::F32, vec![nf, h, w], &depth)?),
+            ("front_seg", TensorView::new(Dtype::U16, vec![nf, h, w], &seg)?),
+            ("front_intrinsics", TensorView::new(Dtype::F32, vec![3, 3], &intr)?),
+            ("front_extrinsics", TensorView::new(Dtype::F32, vec![4, 4], &extr)?),
+        ];
+        // one metadata key holding the header as JSON: safetensors keeps metadata in a HashMap,
+        // whose order (and so the file's bytes) would change from run to run with several keys
+        let header = Header {
+            format: FORMAT_VERSION.to_string(),
+            skill: self.skill.clone(),
+            suite: self.suite.clone(),
+            variation: self.variation,
+            seed: self.seed,
+            instruction: self.instruction.clone(),
+            success: self.success,
+            segmentation: self.segmentation.clone(),
+        };
+        let mut meta = HashMap::new();
+        meta.insert(HEADER_KEY.to_string(), serde_json::to_string(&header).unwrap_or_default());
+        safetensors::tensor::serialize(tensors, Some(meta))
+    }
+
+    /// Write atomically: a reader never sees a half-written file.
+    pub fn write(&self, path: &Path) -> Result<u64, DataError> {
+        let bytes = self
+            .to_bytes()
+            .map_err(|e| DataError::Write { path: path.to_path_buf(), source: std::io::Error::other(e.to_string()) })?;
+        crate::util::write_atomic(path, &bytes)
+            .map_err(|source| DataError::Write { path: path.to_path_buf(), source })?;
+        Ok(bytes.len() as u64)
+    }
+
+    pub fn read(path: &Path) -> Result<Episode, DataError> {
+        let bytes = std::fs::read(path).map_err(|source| DataError::Read { path: path.to_path_buf(), source })?;
+        Episode::from_bytes(&bytes, path)
+    }
+
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Episode, DataError> {
+        let corrupt = |reason: String| DataError::Corrupt { path: path.to_path_buf(), reason };
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
+        let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupt(e.to_string()))?;
+        let meta = header.metadata().clone().ok_or_else(|| corrupt("no metadata header".into()))?;
+        let text = meta.get(HEADER_KEY).ok_or_else(|| corrupt(format!("metadata `{HEADER_KEY}` missing")))?;
+        // the version first, so that a file of another version says so rather than "corrupt"
+        let format = serde_json::from_str::<serde_json::Value>(text)
+            .ok()
+            .and_then(|v| v.get("format").and_then(|f| f.as_str()).map(str::to_string))
+            .ok_or_else(|| corrupt("header has no format version".into()))?;
+        if format != FORMAT_VERSION {
+            return Err(DataError::Version {
+                path: path.to_path_buf(),
+                found: format,
+                expected: FORMAT_VERSION.into(),
+            });
+        }
+        let header: Header = serde_json::from_str(text).map_err(|e| corrupt(format!("header: {e}")))?;
+        let tensor = |name: &str, dtype: Dtype| -> Result<TensorView, DataError> {
+            let t = st.tensor(name).map_err(|_| corrupt(format!("tensor `{name}` missing")))?;
+            if t.dtype() != dtype {
+                return Err(corrupt(format!("tensor `{name}` is {:?}, expected {dtype:?}", t.dtype())));
+            }
+            Ok(t)
+        };
+        let f32s = |t: &TensorView| -> Vec<f32> {
+            t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+        };
+        let i64s = |t: &TensorView| -> Vec<i64> {
+            t.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect()
+        };
+        let pose_t = tensor("gripper_pose", Dtype::F32)?;
+        let n = pose_t.shape().first().copied().unwrap_or(0);
+        if pose_t.shape() != [n, 7] {
+            return Err(corrupt(format!("gripper_pose has shape {:?}", pose_t.shape())));
+        }
+        let pose = f32s(&pose_t);
+        let open = f32s(&tensor("gripper_open_amount", Dtype::F32)?);
+        let ignore = tensor("ignore_collisions", Dtype::U8)?.data().to_vec();
+        if open.len() != n || ignore.len() != n {
+            return Err(corrupt("per-step tensors disagree on the step count".into()));
+        }
+        let states = (0..n)
+            .map(|i| {
+                let p = &pose[7 * i..7 * i + 7];
+                GripperState {
+                    position: Vector::new(p[0], p[1], p[2]),
+                    rotation: Rotation::from_xyzw(p[3], p[4], p[5], p[6]),
+                    open_amount: open[i],
+                    ignore_collisions: ignore[i] != 0,
+                }
+            })
+            .collect();
+        let to_steps = |v: Vec<i64>, what: &str| -> Result<Vec<usize>, DataError> {
+            v.into_iter()
+                .map(|k| {
+                    usize::try_from(k)
+                        .ok()
+                        .filter(|&k| k < n.max(1))
+                        .ok_or_else(|| corrupt(format!("{what} index {k} out of range")))
+                })
+                .collect()
+        };
+        let keyframes = to_steps(i64s(&tensor("keyframes", Dtype::I64)?), "keyframe")?;
+        let steps = to_steps(i64s(&tensor("frame_steps", Dtype::I64)?), "frame")?;
+        let rgb_t = tensor("front_rgb", Dtype::U8)?;
+        let shape = rgb_t.shape().to_vec();
+        if shape.len() != 4 || shape[0] != steps.len() || shape[3] != 3 {
+            return Err(corrupt(format!("front_rgb has shape {shape:?}")));
+        }
+        let (h, w) = (shape[1], shape[2]);
+        let depth_t = tensor("front_depth", Dtype::F32)?;
+        let seg_t = tensor("front_seg", Dtype::U16)?;
+        if depth_t.shape() != [steps.len(), h, w] || seg_t.shape() != [steps.len(), h, w] {
+            return Err(corrupt("front_depth / front_seg shapes disagree with front_rgb".into()));
+        }
+        let intr = f32s(&tensor("front_intrinsics", Dtype::F32)?);
+        let extr = f32s(&tensor("front_extrinsics", Dtype::F32)?);
+        if intr.len() != 9 || extr.len() != 16 {
+            return Err(corrupt("camera tensors have the wrong size".into()));
+        }
+        let mut intrinsics = [0.0; 9];
+        intrinsics.copy_from_slice(&intr);
+        let mut extrinsics = [0.0; 16];
+        extrinsics.copy_from_slice(&extr);
+        Ok(Episode {
+            skill: header.skill,
+            suite: header.suite,
+            variation: header.variation,
+            seed: header.seed,
+            instruction: header.instruction,
+            success: header.success,
+            segmentation: header.segmentation,
+            states,
+            keyframes,
+            frames: Frames {
+                width: w,
+                height: h,
+                steps,
+                rgb: rgb_t.data().to_vec(),
+                depth: f32s(&depth_t),
+                seg: seg_t.data().chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
+                intrinsics,
+                extrinsics,
+            },
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::SimConfig;
+    use crate::sim::tasks;
+
+    fn recorded() -> Episode {
+        let cfg = SimConfig::default_preset();
+        let spec = tasks::lookup("pick_up_cup").unwrap();
+        super::super::record::record_expert(spec, &cfg, 2, 5).unwrap().0
+    }
+
+    #[test]
+    fn episode_round_trips_through_its_file() {
+        let ep = recorded();
+        assert!(ep.success);
+        assert!(ep.instruction.contains(tasks::common::COLORS[5].0), "{}", ep.instruction);
+        assert_eq!(ep.frames.steps, needed_frames(ep.states.len(), &ep.keyframes));
+        assert!(ep.frames.steps.contains(&0) && ep.keyframes.iter().all(|k| ep.frames.steps.contains(k)));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("ep_0000.safetensors");
+        let bytes = ep.write(&path).unwrap();
+        assert_eq!(bytes, std::fs::metadata(&path).unwrap().len());
+        let back = Episode::read(&path).unwrap();
+        assert_eq!(back, ep);
+    }
+
+    #[test]
+    fn truncated_file_is_refused_by_name() {
+        let ep = recorded();
+        let bytes = ep.to_bytes().unwrap();
+        for cut in [10usize, bytes.len() / 2, bytes.len() - 1] {
+            let err = Episode::from_bytes(&bytes[..cut], Path::new("data/x/ep_0007.safetensors")).unwrap_err();
+            let msg = err.to_string();
+            assert!(matches!(err, DataError::Corrupt { .. }), "{msg}");
+            assert!(msg.contains("ep_0007.safetensors") && msg.contains("corrupt"), "{msg}");
+        }
+    }
+
+    #[test]
+    fn other_format_version_is_refused() {
+        let mut ep = recorded();
+        ep.frames.steps.truncate(1);
+        let n = ep.frames.width * ep.frames.height;
+        ep.frames.rgb.truncate(3 * n);
+        ep.frames.depth.truncate(n);
+        ep.frames.seg.truncate(n);
+        let bytes = ep.to_bytes().unwrap();
+        // rewrite the version string in the header (same length keeps the header valid)
+        let text = String::from_utf8_lossy(&bytes[..2000.min(bytes.len())]).into_owned();
+        assert!(text.contains(FORMAT_VERSION));
+        let mut bad = bytes.clone();
+        let at = bytes.windows(FORMAT_VERSION.len()).position(|w| w == FORMAT_VERSION.as_bytes()).unwrap();
+        bad[at + FORMAT_VERSION.len() - 1] = b'9';
+        let err = Episode::from_bytes(&bad, Path::new("old.safetensors")).unwrap_err();
+        assert!(matches!(err, DataError::Version { .. }), "{err}");
+        assert!(err.to_string().contains("nbagent-episode-9"), "{err}");
+    }
+
+    #[test]
+    fn missing_file_is_named() {
+        let err = Episode::read(Path::new("no/such/ep.safetensors")).unwrap_err();
+        assert!(err.to_string().contains("no/such/ep.safetensors"), "{err}");
+    }
+}

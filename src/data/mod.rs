@@ -1,0 +1,9 @@
+//! Demonstrations to training data: recording expert episodes, keyframe discovery and episode
+//! files (training pairs, augmentation and the replay memory come next).
+
+pub mod episode;
+pub mod keyframes;
+pub mod record;
+
+pub use episode::{DataError, Episode, Frames, FORMAT_VERSION};
+pub use keyframes::{discover, GripperState};
