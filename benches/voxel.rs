@@ -42,5 +42,28 @@ fn voxelize(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, voxelize);
+/// A training batch of 4: augment each sample's cloud and action (PerAct's SE(3) draw), then
+/// voxelise it into a fresh-looking grid; the policy consumes a batch in tens of milliseconds.
+fn augmented_batch(c: &mut Criterion) {
+    use nbagent::sim::{KeyframeAction, Rotation, Vector};
+    let (points, rgb) = front_cloud();
+    let spec = GridSpec::rlbench(32).expect("grid");
+    let mut grids: Vec<VoxelGrid> = (0..4).map(|_| VoxelGrid::new(spec)).collect();
+    let action =
+        KeyframeAction::new(Vector::new(0.2, 0.0, 0.9), Rotation::from_rotation_x(std::f32::consts::PI), true, false);
+    let mut rng = nbagent::util::rng_for(0, "bench-augment");
+    let mut cloud = points.clone();
+    c.bench_function("batch/augment_and_voxelize_4_samples_32^3", |b| {
+        b.iter(|| {
+            for g in grids.iter_mut() {
+                cloud.copy_from_slice(&points);
+                let (a, _) = nbagent::data::augment::augment(&mut rng, &spec, &mut cloud, &action);
+                black_box(a);
+                black_box(g.voxelize(&cloud, &rgb).expect("voxelizes").len());
+            }
+        })
+    });
+}
+
+criterion_group!(benches, voxelize, augmented_batch);
 criterion_main!(benches);

@@ -77,3 +77,84 @@ fn hsv_to_rgb(h: f32, s: f32, v: f32) -> [u8; 3] {
 pub fn seg_to_rgb(frame: &Frame) -> Vec<u8> {
     frame.seg.iter().flat_map(|&s| seg_color(s)).collect()
 }
+
+/// An isometric picture of a voxel grid (`[10, X, Y, Z]`, PerAct's channels): every occupied
+/// voxel drawn as a square in its mean colour, far to near, seen from the front camera's side
+/// (+x, -y, above); the `target` voxel, if any, in magenta on top.
+pub fn voxel_picture(grid: &[f32], n: usize, target: Option<[usize; 3]>, size: usize) -> Vec<u8> {
+    let nn = n * n * n;
+    let mut img = vec![245u8; size * size * 3];
+    // view direction and screen axes
+    let d = [-1.0f32, 1.0, -1.0].map(|v| v / 3f32.sqrt());
+    let r = [1.0f32 / 2f32.sqrt(), 1.0 / 2f32.sqrt(), 0.0];
+    // up = r x d
+    let up = [r[1] * d[2] - r[2] * d[1], r[2] * d[0] - r[0] * d[2], r[0] * d[1] - r[1] * d[0]];
+    let dot = |a: [f32; 3], b: [f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    // the grid's corners fix the scale so that the whole cube fits
+    let (mut umin, mut umax, mut vmin, mut vmax) = (f32::MAX, f32::MIN, f32::MAX, f32::MIN);
+    for c in 0..8 {
+        let p = [(c & 1) as f32, ((c >> 1) & 1) as f32, ((c >> 2) & 1) as f32].map(|v| v * n as f32);
+        let (u, v) = (dot(p, r), dot(p, up));
+        umin = umin.min(u);
+        umax = umax.max(u);
+        vmin = vmin.min(v);
+        vmax = vmax.max(v);
+    }
+    let scale = 0.92 * size as f32 / (umax - umin).max(vmax - vmin);
+    let (ou, ov) = ((umin + umax) / 2.0, (vmin + vmax) / 2.0);
+    let to_px = |p: [f32; 3]| {
+        let x = (dot(p, r) - ou) * scale + size as f32 / 2.0;
+        let y = size as f32 / 2.0 - (dot(p, up) - ov) * scale;
+        (x, y)
+    };
+    let square = |img: &mut Vec<u8>, cx: f32, cy: f32, half: f32, color: [u8; 3], border: [u8; 3]| {
+        let (x0, x1) = ((cx - half).floor().max(0.0) as usize, ((cx + half).ceil() as usize).min(size));
+        let (y0, y1) = ((cy - half).floor().max(0.0) as usize, ((cy + half).ceil() as usize).min(size));
+        for y in y0..y1 {
+            for x in x0..x1 {
+                let edge = (x as f32 - (cx - half)).abs() < 1.0
+                    || (x as f32 - (cx + half - 1.0)).abs() < 1.0
+                    || (y as f32 - (cy - half)).abs() < 1.0
+                    || (y as f32 - (cy + half - 1.0)).abs() < 1.0;
+                let c = if edge { border } else { color };
+                img[3 * (y * size + x)..3 * (y * size + x) + 3].copy_from_slice(&c);
+            }
+        }
+    };
+    // the grid's floor outline for orientation
+    for i in 0..=n {
+        for (a, b) in
+            [([i as f32, 0.0, 0.0], [i as f32, n as f32, 0.0]), ([0.0, i as f32, 0.0], [n as f32, i as f32, 0.0])]
+        {
+            for s in 0..200 {
+                let t = s as f32 / 199.0;
+                let (x, y) = to_px([a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, 0.0]);
+                if x >= 0.0 && y >= 0.0 && (x as usize) < size && (y as usize) < size {
+                    let k = 3 * (y as usize * size + x as usize);
+                    img[k..k + 3].copy_from_slice(&[215, 215, 220]);
+                }
+            }
+        }
+    }
+    let mut voxels: Vec<(f32, usize)> = (0..nn)
+        .filter(|&v| grid.get(9 * nn + v).copied().unwrap_or(0.0) > 0.0)
+        .map(|v| {
+            let (i, j, k) = (v / (n * n), (v / n) % n, v % n);
+            (i as f32 - j as f32 + k as f32, v)
+        })
+        .collect();
+    voxels.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let half = 0.62 * scale;
+    for &(_, v) in &voxels {
+        let (i, j, k) = (v / (n * n), (v / n) % n, v % n);
+        let (x, y) = to_px([i as f32 + 0.5, j as f32 + 0.5, k as f32 + 0.5]);
+        let c = [3, 4, 5].map(|ch| ((grid[ch * nn + v] + 1.0) * 127.5).clamp(0.0, 255.0) as u8);
+        let b = c.map(|x| (x as f32 * 0.6) as u8);
+        square(&mut img, x, y, half, c, b);
+    }
+    if let Some([i, j, k]) = target {
+        let (x, y) = to_px([i as f32 + 0.5, j as f32 + 0.5, k as f32 + 0.5]);
+        square(&mut img, x, y, half * 1.8, [255, 0, 200], [90, 0, 70]);
+    }
+    img
+}

@@ -4,6 +4,7 @@ use crate::config::SimConfig;
 use crate::sim::{scene, tasks};
 use crate::sim::{CameraRig, Frame, Renderer, World};
 use crate::viz;
+use crate::voxel::{ActionBins, GridSpec, VoxelGrid};
 use anyhow::Context;
 use std::path::PathBuf;
 
@@ -34,19 +35,26 @@ pub struct RenderArgs {
     /// Run the skill's scripted expert first, and picture the scene where it ends.
     #[arg(long)]
     pub after_expert: bool,
+    /// Also write the front camera's voxel grid (PerAct's scatter-mean, this many voxels a
+    /// side) as an isometric picture, with the expert's first target voxel marked.
+    #[arg(long)]
+    pub voxels: Option<usize>,
     /// Only the front camera (skip the NeRF views).
     #[arg(long)]
     pub front_only: bool,
 }
 
 /// The scene of a skill (after its settle steps) or of a simulator-core scene.
-fn build_scene(cfg: &SimConfig, a: &RenderArgs) -> anyhow::Result<(World, &'static str, Option<String>)> {
+type Built = (World, &'static str, Option<String>, Option<crate::sim::Vector>);
+
+fn build_scene(cfg: &SimConfig, a: &RenderArgs) -> anyhow::Result<Built> {
     if let Ok(spec) = tasks::lookup(&a.skill) {
         let mut ep = spec.episode(cfg, a.seed, a.variation)?;
         for _ in 0..a.settle_steps.saturating_sub(tasks::SETTLE_STEPS) {
             ep.world.step();
             ep.task.step(&mut ep.world);
         }
+        let target = ep.task.expert(&ep.world).first().map(|k| k.position);
         if a.after_expert {
             let r = ep.run_expert(&mut |_, _| {});
             eprintln!(
@@ -56,7 +64,7 @@ fn build_scene(cfg: &SimConfig, a: &RenderArgs) -> anyhow::Result<(World, &'stat
                 r.error.map(|e| format!(" ({e})")).unwrap_or_default()
             );
         }
-        return Ok((ep.world, spec.name, Some(ep.instruction)));
+        return Ok((ep.world, spec.name, Some(ep.instruction), target));
     }
     if a.after_expert {
         anyhow::bail!("--after-expert needs a skill; `{}` is a scene without an expert", a.skill);
@@ -73,7 +81,7 @@ fn build_scene(cfg: &SimConfig, a: &RenderArgs) -> anyhow::Result<(World, &'stat
     let mut world = World::new(cfg);
     let mut rng = crate::util::rng_for(a.seed, &format!("scene/{}", spec.name));
     spec.build_into(&mut world, &mut rng, a.variation, a.settle_steps)?;
-    Ok((world, spec.name, None))
+    Ok((world, spec.name, None, None))
 }
 
 pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
@@ -85,7 +93,7 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
         cfg.cameras.width = r;
         cfg.cameras.height = r;
     }
-    let (world, name, instruction) = build_scene(&cfg, &a)?;
+    let (world, name, instruction, target) = build_scene(&cfg, &a)?;
     let rig = CameraRig::from_config(&cfg.cameras);
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create output directory {}", a.out.display()))?;
     let mut renderer = Renderer::new();
@@ -102,6 +110,23 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
             viz::write_png(&path, w, h, &rgb)?;
             written.push(path);
         }
+    }
+    if let Some(n) = a.voxels {
+        let spec = GridSpec::rlbench(n)?;
+        renderer.render(&world, &rig.front, &mut frame);
+        let points = rig.front.world_points(&frame);
+        let mut grid = VoxelGrid::new(spec);
+        grid.voxelize(&points, &frame.rgb)?;
+        let mark = target.and_then(|p| ActionBins::new(spec).voxel_of(p));
+        let size = 512;
+        let path = a.out.join(format!("front_voxels_{n}.png"));
+        viz::write_png(&path, size, size, &viz::voxel_picture(grid.grid(), n, mark, size))?;
+        eprintln!(
+            "{n}^3 grid: {} occupied voxels{}",
+            grid.occupied(),
+            if mark.is_some() { ", target marked" } else { "" }
+        );
+        written.push(path);
     }
     let cameras: Vec<_> = cams
         .iter()
