@@ -1,9 +1,10 @@
-//! Demonstrations to training data: recording expert episodes, keyframe discovery and episode
-//! files (training pairs, augmentation and the replay memory come next).
+//! Demonstrations to training data: recording expert episodes, keyframe discovery, episode
+//! files, PerAct's training pairs, SE(3) augmentation and the replay memory.
 
 pub mod augment;
 pub mod episode;
 pub mod keyframes;
+pub mod memory;
 pub mod pairs;
 pub mod record;
 
