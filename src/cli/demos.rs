@@ -17,9 +17,10 @@ pub struct DemosArgs {
     /// Only these skills (comma-separated RLBench names); all of the suite by default.
     #[arg(long)]
     pub skills: Option<String>,
-    /// Episodes per skill (variations cycle: episode i has variation i mod count).
-    #[arg(long, default_value_t = 20)]
-    pub episodes: usize,
+    /// Episodes per skill (variations cycle: episode i has variation i mod count); 20 for
+    /// train and 25 for test by default, as the paper.
+    #[arg(long)]
+    pub episodes: Option<usize>,
     /// train or test: disjoint seed ranges, so test scenes are never trained on.
     #[arg(long, default_value = "train")]
     pub split: String,
@@ -244,8 +245,10 @@ fn record(
 ) -> anyhow::Result<i32> {
     let suite = specs[0].suite.name();
     let mut jobs = Vec::new();
+    let episodes = a.episodes.unwrap_or(if a.split == "test" { 25 } else { 20 });
+    let views = a.split != "test";
     for s in specs {
-        for e in 0..a.episodes {
+        for e in 0..episodes {
             let path = a.out.join(suite).join(s.name).join(&a.split).join(format!("ep_{e:04}.safetensors"));
             jobs.push((*s, e % s.variations, base + e as u64, path));
         }
@@ -274,7 +277,7 @@ fn record(
                 return Ok((entry, true));
             }
         }
-        let (ep, r) = record_expert(spec, cfg, *seed, *v)?;
+        let (ep, r) = record_expert(spec, cfg, *seed, *v, views)?;
         let bytes = ep.write(path)?;
         let entry = IndexEntry {
             skill: spec.name,

@@ -92,6 +92,7 @@ pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
         }
         cfg.cameras.width = r;
         cfg.cameras.height = r;
+        cfg.cameras.view_size = r;
     }
     let (world, name, instruction, target) = build_scene(&cfg, &a)?;
     let rig = CameraRig::from_config(&cfg.cameras);

@@ -57,6 +57,8 @@ pub struct CamerasConfig {
     /// at angles `orbit_start_rad + k * orbit_step_rad`, k = 0..views (GNFactor: 21 views,
     /// steps 20..40 of 0.1 rad).
     pub views: usize,
+    /// Side of the NeRF views' images in pixels (stored with every recorded frame).
+    pub view_size: usize,
     pub orbit_center: [f32; 3],
     pub orbit_start_rad: f32,
     pub orbit_step_rad: f32,
@@ -103,6 +105,7 @@ impl SimConfig {
         check_range(src, "cameras.height", c.height, 8, 2048)?;
         check_range(src, "cameras.fov_deg", c.fov_deg, 5.0, 150.0)?;
         check_range(src, "cameras.views", c.views, 0, 256)?;
+        check_range(src, "cameras.view_size", c.view_size, 8, 1024)?;
         let d: f32 = (0..3).map(|i| (c.front_position[i] - c.front_look_at[i]).powi(2)).sum();
         if d.sqrt() < 1e-3 {
             return Err(src.invalid(

@@ -6,8 +6,8 @@
 //! Writing is atomic (temporary file + rename); reading checks the format version, every
 //! tensor's presence, dtype and shape, and names the file in every error.
 //!
-//! Not stored yet: the 21 NeRF views (they come with the SSR issue; at 128x128 they would be
-//! ~3 MB a frame).
+//! The 21 NeRF views are stored as RGB at `cameras.view_size` (64 px by default: at 128 px they
+//! would triple an episode's size); their semantic targets are computed from these at training.
 
 use super::keyframes::GripperState;
 use crate::sim::{Rotation, Vector};
@@ -72,6 +72,12 @@ pub struct Frames {
     /// Row-major K (3x3) and camera-to-world pose (4x4, column-major as glam's `Mat4`).
     pub intrinsics: [f32; 9],
     pub extrinsics: [f32; 16],
+    /// The NeRF views (GNFactor's ring) at the same frames: `[F, V, S, S, 3]` RGB, one K for
+    /// all views and a camera-to-world pose (4x4, column-major) per view.
+    pub view_size: usize,
+    pub view_rgb: Vec<u8>,
+    pub view_intrinsics: [f32; 9],
+    pub view_extrinsics: Vec<[f32; 16]>,
 }
 
 #[derive(Debug, Clone, PartialEq)]
@@ -144,6 +150,8 @@ impl Episode {
         let (h, w) = (f.height, f.width);
         let (pose, open, keys, steps) = (le(&pose), le(&open), le(&keys), le(&steps));
         let (depth, seg, intr, extr) = (le(&f.depth), le(&f.seg), le(&f.intrinsics), le(&f.extrinsics));
+        let nv = f.view_extrinsics.len();
+        let (vintr, vextr) = (le(&f.view_intrinsics), le(&f.view_extrinsics.concat()));
         let tensors: Vec<(&str, TensorView)> = vec![
             ("gripper_pose", TensorView::new(Dtype::F32, vec![n, 7], &pose)?),
             ("gripper_open_amount", TensorView::new(Dtype::F32, vec![n], &open)?),
@@ -155,6 +163,9 @@ impl Episode {
             ("front_seg", TensorView::new(Dtype::U16, vec![nf, h, w], &seg)?),
             ("front_intrinsics", TensorView::new(Dtype::F32, vec![3, 3], &intr)?),
             ("front_extrinsics", TensorView::new(Dtype::F32, vec![4, 4], &extr)?),
+            ("view_rgb", TensorView::new(Dtype::U8, vec![nf, nv, f.view_size, f.view_size, 3], &f.view_rgb)?),
+            ("view_intrinsics", TensorView::new(Dtype::F32, vec![3, 3], &vintr)?),
+            ("view_extrinsics", TensorView::new(Dtype::F32, vec![nv, 4, 4], &vextr)?),
         ];
         // one metadata key holding the header as JSON: safetensors keeps metadata in a HashMap,
         // whose order (and so the file's bytes) would change from run to run with several keys
@@ -270,6 +281,20 @@ impl Episode {
         if intr.len() != 9 || extr.len() != 16 {
             return Err(corrupt("camera tensors have the wrong size".into()));
         }
+        let vrgb_t = tensor("view_rgb", Dtype::U8)?;
+        let vshape = vrgb_t.shape().to_vec();
+        if vshape.len() != 5 || vshape[0] != steps.len() || vshape[2] != vshape[3] || vshape[4] != 3 {
+            return Err(corrupt(format!("view_rgb has shape {vshape:?}")));
+        }
+        let (nv, vs) = (vshape[1], vshape[2]);
+        let vintr = f32s(&tensor("view_intrinsics", Dtype::F32)?);
+        let vextr = f32s(&tensor("view_extrinsics", Dtype::F32)?);
+        if vintr.len() != 9 || vextr.len() != 16 * nv {
+            return Err(corrupt("view camera tensors have the wrong size".into()));
+        }
+        let mut view_intrinsics = [0.0; 9];
+        view_intrinsics.copy_from_slice(&vintr);
+        let view_extrinsics = vextr.chunks_exact(16).map(|c| c.try_into().unwrap_or([0.0; 16])).collect();
         let mut intrinsics = [0.0; 9];
         intrinsics.copy_from_slice(&intr);
         let mut extrinsics = [0.0; 16];
@@ -293,6 +318,10 @@ impl Episode {
                 seg: seg_t.data().chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
                 intrinsics,
                 extrinsics,
+                view_size: vs,
+                view_rgb: vrgb_t.data().to_vec(),
+                view_intrinsics,
+                view_extrinsics,
             },
         })
     }
@@ -307,7 +336,7 @@ mod tests {
     fn recorded() -> Episode {
         let cfg = SimConfig::default_preset();
         let spec = tasks::lookup("pick_up_cup").unwrap();
-        super::super::record::record_expert(spec, &cfg, 2, 5).unwrap().0
+        super::super::record::record_expert(spec, &cfg, 2, 5, true).unwrap().0
     }
 
     #[test]
@@ -345,6 +374,8 @@ mod tests {
         ep.frames.rgb.truncate(3 * n);
         ep.frames.depth.truncate(n);
         ep.frames.seg.truncate(n);
+        let v = ep.frames.view_extrinsics.len() * ep.frames.view_size * ep.frames.view_size * 3;
+        ep.frames.view_rgb.truncate(v);
         let bytes = ep.to_bytes().unwrap();
         // rewrite the version string in the header (same length keeps the header valid)
         let text = String::from_utf8_lossy(&bytes[..2000.min(bytes.len())]).into_owned();

@@ -35,6 +35,9 @@ pub trait SelectionRule {
     fn name(&self) -> &'static str;
 }
 
+/// The paper's memory: 4 episodes of every old skill.
+pub const DEFAULT_PER_SKILL: usize = 4;
+
 /// Uniformly at random, from a seed (the same seed keeps the same episodes).
 #[derive(Debug, Clone, Copy)]
 pub struct RandomSelection {
@@ -98,7 +101,8 @@ impl ReplayMemory {
             path: path.to_path_buf(),
             source: std::io::Error::other(e.to_string()),
         })?;
-        crate::util::write_atomic(path, text.as_bytes()).map_err(|source| MemoryError::Write { path: path.to_path_buf(), source })
+        crate::util::write_atomic(path, text.as_bytes())
+            .map_err(|source| MemoryError::Write { path: path.to_path_buf(), source })
     }
 
     pub fn load(path: &Path) -> Result<ReplayMemory, MemoryError> {
@@ -117,7 +121,9 @@ mod tests {
     use super::*;
 
     fn candidates(n: usize) -> Vec<EpisodeRef> {
-        (0..n).map(|i| EpisodeRef { file: format!("ep_{i:04}.safetensors").into(), variation: i % 3, seed: i as u64 }).collect()
+        (0..n)
+            .map(|i| EpisodeRef { file: format!("ep_{i:04}.safetensors").into(), variation: i % 3, seed: i as u64 })
+            .collect()
     }
 
     #[test]

@@ -65,7 +65,7 @@ mod tests {
     fn pairs_follow_peract_chains() {
         let cfg = SimConfig::default_preset();
         let spec = tasks::lookup("open_drawer").unwrap();
-        let (ep, _) = crate::data::record::record_expert(spec, &cfg, 1, 2).unwrap();
+        let (ep, _) = crate::data::record::record_expert(spec, &cfg, 1, 2, false).unwrap();
         let pairs = training_pairs(&ep);
         let k = &ep.keyframes;
         // the first chain starts at frame 0 and walks every keyframe

@@ -28,12 +28,14 @@ fn state_of(w: &World, a: Option<&KeyframeAction>) -> GripperState {
     }
 }
 
-/// Record one expert episode with its frames.
+/// Record one expert episode with its frames (and the NeRF views at them when `views`; test
+/// episodes, never trained on, go without).
 pub fn record_expert(
     spec: &'static SkillSpec,
     cfg: &SimConfig,
     seed: u64,
     variation: usize,
+    views: bool,
 ) -> Result<(Episode, EpisodeResult), RecordError> {
     // pass 1: the gripper track (state 0 is the scene before the first action)
     let mut ep = spec.episode(cfg, seed, variation)?;
@@ -55,9 +57,26 @@ pub fn record_expert(
         seg: Vec::with_capacity(needed.len() * w * h),
         intrinsics: cam.intrinsics.matrix().concat().try_into().unwrap_or([0.0; 9]),
         extrinsics: cam.pose.to_mat4().to_cols_array(),
+        view_size: cfg.cameras.view_size,
+        view_rgb: Vec::new(),
+        view_intrinsics: rig
+            .views
+            .first()
+            .map(|v| v.intrinsics)
+            .unwrap_or(cam.intrinsics)
+            .matrix()
+            .concat()
+            .try_into()
+            .unwrap_or([0.0; 9]),
+        view_extrinsics: if views {
+            rig.views.iter().map(|v| v.pose.to_mat4().to_cols_array()).collect()
+        } else {
+            Vec::new()
+        },
     };
     let mut renderer = Renderer::new();
     let mut frame = Frame::new(w, h);
+    let mut view_frame = Frame::new(cfg.cameras.view_size, cfg.cameras.view_size);
     let mut replay = spec.episode(cfg, seed, variation)?;
     let mut step = 0usize;
     let mut diverged = None;
@@ -68,6 +87,10 @@ pub fn record_expert(
             frames.rgb.extend_from_slice(&frame.rgb);
             frames.depth.extend_from_slice(&frame.depth);
             frames.seg.extend_from_slice(&frame.seg);
+            for v in rig.views.iter().filter(|_| views) {
+                renderer.render(world, v, &mut view_frame);
+                frames.view_rgb.extend_from_slice(&view_frame.rgb);
+            }
         }
     };
     grab(&replay.world, 0, &mut frames);

@@ -119,11 +119,13 @@ impl CameraRig {
         let target = Vector::from_array(c.front_look_at);
         let front = Camera::look_at("front", eye, target, intr);
         let center = Vector::from_array(c.orbit_center);
+        let view_intr = Intrinsics::from_fov(c.view_size, c.view_size, c.fov_deg);
         let views = (0..c.views)
             .map(|k| {
                 let a = c.orbit_start_rad + k as f32 * c.orbit_step_rad;
                 let orbit = Pose::from_parts(center, Rotation::from_rotation_z(a)) * Pose::from_translation(-center);
                 let mut cam = front.clone();
+                cam.intrinsics = view_intr;
                 cam.name = format!("view{k:02}");
                 cam.pose = orbit * front.pose;
                 cam
