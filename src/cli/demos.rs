@@ -229,7 +229,6 @@ struct IndexEntry {
     seed: u64,
     file: String,
     success: bool,
-    expert_keyframes: usize,
     keyframes: usize,
     steps: usize,
     bytes: u64,
@@ -256,43 +255,28 @@ fn record(
     let t0 = std::time::Instant::now();
     let results = parallel_map(jobs.len(), threads, &|i| -> anyhow::Result<(IndexEntry, bool)> {
         let (spec, v, seed, path) = &jobs[i];
-        let file = path.display().to_string();
-        // a file that reads back whole is kept: re-running `demos` only fills the gaps
-        if let Ok(ep) = Episode::read(path) {
-            if ep.skill == spec.name && ep.seed == *seed && ep.variation == *v {
-                let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
-                let entry = IndexEntry {
-                    skill: spec.name,
-                    split: a.split.clone(),
-                    variation: *v,
-                    seed: *seed,
-                    file,
-                    success: ep.success,
-                    expert_keyframes: 0,
-                    keyframes: ep.keyframes.len(),
-                    steps: ep.states.len(),
-                    bytes,
-                    instruction: ep.instruction,
-                };
-                return Ok((entry, true));
-            }
-        }
-        let (ep, r) = record_expert(spec, cfg, *seed, *v, views)?;
-        let bytes = ep.write(path)?;
-        let entry = IndexEntry {
+        let entry = |ep: &Episode, bytes: u64| IndexEntry {
             skill: spec.name,
             split: a.split.clone(),
             variation: *v,
             seed: *seed,
-            file,
-            success: r.success,
-            expert_keyframes: r.keyframes,
+            file: path.display().to_string(),
+            success: ep.success,
             keyframes: ep.keyframes.len(),
             steps: ep.states.len(),
             bytes,
-            instruction: ep.instruction,
+            instruction: ep.instruction.clone(),
         };
-        Ok((entry, false))
+        // a file that reads back whole is kept: re-running `demos` only fills the gaps
+        if let Ok(ep) = Episode::read(path) {
+            if ep.skill == spec.name && ep.seed == *seed && ep.variation == *v {
+                let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+                return Ok((entry(&ep, bytes), true));
+            }
+        }
+        let (ep, _) = record_expert(spec, cfg, *seed, *v, views)?;
+        let bytes = ep.write(path)?;
+        Ok((entry(&ep, bytes), false))
     });
     let mut entries = Vec::new();
     let mut skipped = 0;
