@@ -222,10 +222,8 @@ impl Episode {
                 break;
             }
         }
-        if !done {
-            if task.success(&self.world) {
-                done = true;
-            }
+        if !done && task.success(&self.world) {
+            done = true;
         }
         if !done {
             for _ in 0..TAIL_STEPS {

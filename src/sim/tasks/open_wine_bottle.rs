@@ -6,7 +6,7 @@
 //! Difference from RLBench: there the cap is not a registered graspable and the real gripper's
 //! friction turns it; our gripper holds only graspables, so the cap is registered.
 
-use super::common::{at, place_base, top_down};
+use super::common::{place_base, top_down};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
@@ -72,7 +72,6 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     let joint = world.physics.insert_multibody_joint(bottle, cap, joint);
     // the detector rides on the bottle: knocking the bottle over does not uncap it
     let detector = world.add_sensor(bottle, "wine_bottle/cap_detector", upright(0.05, 0.03, top + 0.01));
-    let _ = at;
     Box::new(OpenWineBottle { bottle, cap, joint, detector, yaw })
 }
 

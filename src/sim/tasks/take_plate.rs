@@ -7,7 +7,7 @@ use super::common::{at, fill, place_base, top_down, yaw_of};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
-use crate::sim::{Pose, Vector, TABLE_TOP_Z};
+use crate::sim::{Pose, Vector};
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
@@ -85,7 +85,6 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         "table/success_target",
         ColliderBuilder::cuboid(0.13, 0.16, 0.03).translation(Vector::new(TARGET[0], TARGET[1], 0.03)),
     );
-    let _ = TABLE_TOP_Z;
     Box::new(TakePlate { base, plate, source, target, color: COLORS[variation].0 })
 }
 

@@ -2,7 +2,7 @@
 //! desktop computer; pull it out and let go. Success (RLBench): the stick out of the port's
 //! sensor and nothing grasped. Expert: grasp the stick, pull it along the port's axis, open.
 
-use super::common::{at, fixed_boxes, place_base, top_down, yaw_of};
+use super::common::{fixed_boxes, place_base, top_down, yaw_of};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
@@ -96,7 +96,6 @@ impl Task for TakeUsbOut {
         let pull = self.base.rotation * Vector::new(0.08, 0.0, 0.0);
         let z = grip.z + 0.002;
         let p = Vector::new(grip.x, grip.y, z);
-        let _ = at;
         vec![
             KeyframeAction::new(p, rot, false, false),
             KeyframeAction::new(p + pull, rot, false, true),

@@ -2,7 +2,7 @@
 //! one has turned more than 1.57 rad (RLBench `JointCondition(left_joint|right_joint, 1.57)`).
 //! Variations: left, right. Expert: above the handle, grasp it, turn 100 degrees.
 
-use super::common::{at, fill, fixed_boxes, place_base, revolute_angle, top_down, yaw_of};
+use super::common::{fill, fixed_boxes, place_base, revolute_angle, top_down, yaw_of};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
@@ -72,7 +72,6 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         world.physics.insert_impulse_joint(body, h, joint);
         handles.push(h);
     }
-    let _ = (at, Rotation::IDENTITY);
     Box::new(TurnTap { body, handle: handles[variation], side: SIDES[variation] })
 }
 
