@@ -1,0 +1,232 @@
+//! Layers built from candle's basic ops, so that autograd reaches every parameter.
+//!
+//! candle's fused `LayerNorm`/`layer_norm`/`rms_norm` and `softmax_last_dim` return no gradient
+//! (stack-notes: they use `apply_op*_no_bwd`, and `backward()` raises nothing), so the norm here
+//! is written from `mean`/`sqr`/`sqrt`, and attention uses `ops::softmax` (checked correct). A
+//! finite-difference test in f64 covers every layer.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+/// LayerNorm over the last dimension: `(x - mean) / sqrt(var + eps) * weight + bias`.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?;
+        let bias = vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?;
+        Ok(LayerNorm { weight, bias, eps: 1e-5 })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let centred = x.broadcast_sub(&mean)?;
+        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
+        let norm = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
+        norm.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// `Linear(dim -> 2 * hidden)`, then `a * gelu(g)` on the two halves (PerceiverIO's GEGLU).
+pub fn geglu(x: &Tensor) -> Result<Tensor> {
+    let n = x.dim(D::Minus1)?;
+    let a = x.narrow(D::Minus1, 0, n / 2)?;
+    let g = x.narrow(D::Minus1, n / 2, n / 2)?;
+    a.mul(&g.gelu_erf()?)
+}
+
+/// The feed-forward block: Linear -> GEGLU -> Linear.
+#[derive(Debug, Clone)]
+pub struct FeedForward {
+    up: Linear,
+    down: Linear,
+}
+
+impl FeedForward {
+    pub fn new(dim: usize, mult: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(FeedForward {
+            up: candle_nn::linear(dim, dim * mult * 2, vb.pp("up"))?,
+            down: candle_nn::linear(dim * mult, dim, vb.pp("down"))?,
+        })
+    }
+}
+
+impl Module for FeedForward {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.down.forward(&geglu(&self.up.forward(x)?)?)
+    }
+}
+
+/// Multi-head attention of `queries` `[b, n, q_dim]` over `context` `[b, m, c_dim]`.
+#[derive(Debug, Clone)]
+pub struct Attention {
+    to_q: Linear,
+    to_k: Linear,
+    to_v: Linear,
+    to_out: Linear,
+    heads: usize,
+    dim_head: usize,
+}
+
+impl Attention {
+    pub fn new(
+        q_dim: usize,
+        c_dim: usize,
+        heads: usize,
+        dim_head: usize,
+        out_dim: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let inner = heads * dim_head;
+        Ok(Attention {
+            to_q: candle_nn::linear_no_bias(q_dim, inner, vb.pp("to_q"))?,
+            to_k: candle_nn::linear_no_bias(c_dim, inner, vb.pp("to_k"))?,
+            to_v: candle_nn::linear_no_bias(c_dim, inner, vb.pp("to_v"))?,
+            to_out: candle_nn::linear(inner, out_dim, vb.pp("to_out"))?,
+            heads,
+            dim_head,
+        })
+    }
+
+    /// `[b, n, q_dim]` x `[b, m, c_dim]` -> `[b, n, out_dim]`.
+    pub fn forward(&self, queries: &Tensor, context: &Tensor) -> Result<Tensor> {
+        let (b, n, _) = queries.dims3()?;
+        let (b2, m, _) = context.dims3()?;
+        if b != b2 {
+            candle_core::bail!("attention: batch {b} of queries vs {b2} of context");
+        }
+        let (h, d) = (self.heads, self.dim_head);
+        let split =
+            |t: Tensor, len: usize| -> Result<Tensor> { t.reshape((b, len, h, d))?.transpose(1, 2)?.contiguous() };
+        let q = split(self.to_q.forward(queries)?, n)?;
+        let k = split(self.to_k.forward(context)?, m)?;
+        let v = split(self.to_v.forward(context)?, m)?;
+        let scale = (d as f64).powf(-0.5);
+        let att = (q.matmul(&k.t()?)? * scale)?;
+        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, h * d))?;
+        self.to_out.forward(&out)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device, Var};
+    use candle_nn::VarMap;
+
+    /// Check d(loss)/d(every variable and the input) against central differences in f64, where
+    /// loss = sum(f(x) * w) for a fixed random `w`.
+    fn grad_check(build: &dyn Fn(VarBuilder) -> Result<Box<dyn Fn(&Tensor) -> Result<Tensor>>>, input_shape: &[usize]) {
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F64, &dev);
+        let f = build(vb).unwrap();
+        let x = Var::from_tensor(&Tensor::randn(0.0f64, 1.0, input_shape, &dev).unwrap()).unwrap();
+        let y = f(x.as_tensor()).unwrap();
+        let w = Tensor::randn(0.0f64, 1.0, y.shape(), &dev).unwrap();
+        let loss_of = |f: &dyn Fn(&Tensor) -> Result<Tensor>, x: &Tensor| -> f64 {
+            f(x).unwrap().mul(&w).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        let loss = y.mul(&w).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let mut vars: Vec<(String, Var)> =
+            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        vars.push(("input".to_string(), x.clone()));
+        let h = 1e-6;
+        for (name, var) in &vars {
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient at all"));
+            let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            // a handful of entries per tensor keeps the test fast
+            for i in (0..base.len()).step_by((base.len() / 5).max(1)) {
+                let mut plus = base.clone();
+                plus[i] += h;
+                let mut minus = base.clone();
+                minus[i] -= h;
+                let shape = var.as_tensor().shape().clone();
+                var.set(&Tensor::from_vec(plus, shape.clone(), &dev).unwrap()).unwrap();
+                let lp = loss_of(&*f, x.as_tensor());
+                var.set(&Tensor::from_vec(minus, shape.clone(), &dev).unwrap()).unwrap();
+                let lm = loss_of(&*f, x.as_tensor());
+                var.set(&Tensor::from_vec(base.clone(), shape, &dev).unwrap()).unwrap();
+                let numeric = (lp - lm) / (2.0 * h);
+                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
+                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_gradients_are_right() {
+        grad_check(
+            &|vb| {
+                let ln = LayerNorm::new(6, vb)?;
+                // move weight and bias off their initial values so both matter
+                Ok(Box::new(move |x: &Tensor| ln.forward(&(x * 1.5)?)))
+            },
+            &[2, 3, 6],
+        );
+    }
+
+    #[test]
+    fn feed_forward_gradients_are_right() {
+        grad_check(
+            &|vb| {
+                let ff = FeedForward::new(4, 2, vb)?;
+                Ok(Box::new(move |x: &Tensor| ff.forward(x)))
+            },
+            &[2, 3, 4],
+        );
+    }
+
+    #[test]
+    fn attention_gradients_are_right() {
+        grad_check(
+            &|vb| {
+                let ctx = Tensor::randn(0.0f64, 1.0, (2, 5, 3), &Device::Cpu)?;
+                let att = Attention::new(4, 3, 2, 3, 4, vb)?;
+                Ok(Box::new(move |x: &Tensor| att.forward(x, &ctx)))
+            },
+            &[2, 3, 4],
+        );
+    }
+
+    /// Why `LayerNorm` is ours: candle's fused one gives its weight no gradient, silently.
+    #[test]
+    fn candle_fused_layer_norm_drops_gradients() {
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        // (the fused kernel has no f64 path: f32)
+        let vb = VarBuilder::from_varmap(&map, DType::F32, &dev);
+        let ln = candle_nn::layer_norm(6, 1e-5, vb.pp("ln")).unwrap();
+        let x = Tensor::randn(0.0f32, 1.0, (2, 6), &dev).unwrap();
+        let loss = ln.forward(&x).unwrap().mul(&x).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let vars = map.all_vars();
+        let reached = vars.iter().filter(|v| grads.get(v.as_tensor()).is_some()).count();
+        assert_eq!(reached, 0, "candle's fused LayerNorm now passes gradients: ours may be retired");
+    }
+
+    #[test]
+    fn layer_norm_normalises() {
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let ln = LayerNorm::new(4, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
+        let x = Tensor::new(&[[1.0f32, 2.0, 3.0, 4.0]], &dev).unwrap();
+        let y: Vec<f32> = ln.forward(&x).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        // (x - 2.5) / sqrt(1.25 + 1e-5)
+        let want = [-1.341635, -0.447212, 0.447212, 1.341635];
+        for (a, b) in y.iter().zip(want) {
+            assert!((a - b).abs() < 1e-5, "{y:?}");
+        }
+    }
+}

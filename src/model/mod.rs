@@ -1,0 +1,4 @@
+//! candle modules of the policy (PerceiverIO with SEP, Q heads, NeRF head), built from layers
+//! whose gradients are checked against finite differences.
+
+pub mod layers;
