@@ -8,6 +8,7 @@ pub mod config;
 pub mod data;
 pub mod model;
 pub mod sim;
+pub mod train;
 pub mod util;
 pub mod viz;
 pub mod voxel;

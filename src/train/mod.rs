@@ -1,0 +1,5 @@
+//! Training: the optimiser (the loop, checkpoints and resume come with the policy).
+
+pub mod lamb;
+
+pub use lamb::{Lamb, LambConfig};
