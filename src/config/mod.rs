@@ -4,8 +4,10 @@
 //! Presets live under `configs/`; each preset is also compiled into the binary so that
 //! `nbagent` works from any directory. A path given on the command line always wins.
 
+pub mod model;
 pub mod sim;
 
+pub use model::ModelConfig;
 pub use sim::SimConfig;
 
 use serde::de::DeserializeOwned;

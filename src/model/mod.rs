@@ -2,3 +2,4 @@
 //! whose gradients are checked against finite differences.
 
 pub mod layers;
+pub mod perceiver;

@@ -1,0 +1,74 @@
+//! Policy sizes (`configs/model/*.toml`): PerAct's PerceiverIO, scaled by config.
+
+use super::{check_range, parse_toml, ConfigError, Source};
+use serde::Deserialize;
+use std::path::Path;
+
+pub const TINY_TOML: &str = include_str!("../../configs/model/tiny.toml");
+
+#[derive(Debug, Clone, Deserialize, PartialEq, serde::Serialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    /// Voxels a side, and the patch side (tokens = (grid / patch)^3).
+    pub grid: usize,
+    pub patch: usize,
+    /// Channels after the 1x1x1 input layer (PerAct: 64).
+    pub voxel_features: usize,
+    /// Width of an input token; half from the voxel patch, half from the proprio (PerAct: 128).
+    pub token_dim: usize,
+    pub latents: usize,
+    pub latent_dim: usize,
+    pub cross_heads: usize,
+    pub self_heads: usize,
+    pub dim_head: usize,
+    /// Self-attention blocks.
+    pub depth: usize,
+    pub ff_mult: usize,
+    /// Language token width (all-MiniLM-L6-v2: 384) and the padded instruction length.
+    pub lang_dim: usize,
+    pub lang_len: usize,
+}
+
+impl ModelConfig {
+    pub fn tiny() -> ModelConfig {
+        Self::from_toml(TINY_TOML, Path::new("configs/model/tiny.toml"))
+            .unwrap_or_else(|e| panic!("built-in configs/model/tiny.toml is invalid: {e}"))
+    }
+
+    pub fn from_toml(text: &str, origin: &Path) -> Result<ModelConfig, ConfigError> {
+        let cfg: ModelConfig = parse_toml(text, origin)?;
+        cfg.validate(&Source(origin.to_path_buf()))?;
+        Ok(cfg)
+    }
+
+    pub fn tokens(&self) -> usize {
+        (self.grid / self.patch).pow(3)
+    }
+
+    fn validate(&self, src: &Source) -> Result<(), ConfigError> {
+        check_range(src, "grid", self.grid, 4, 128)?;
+        check_range(src, "patch", self.patch, 1, 16)?;
+        if self.grid % self.patch != 0 {
+            return Err(src.invalid("patch", self.patch, &format!("a divisor of grid = {}", self.grid)));
+        }
+        if self.token_dim % 2 != 0 {
+            return Err(src.invalid("token_dim", self.token_dim, "an even number (half voxels, half proprio)"));
+        }
+        for (k, v) in [
+            ("voxel_features", self.voxel_features),
+            ("token_dim", self.token_dim),
+            ("latents", self.latents),
+            ("latent_dim", self.latent_dim),
+            ("cross_heads", self.cross_heads),
+            ("self_heads", self.self_heads),
+            ("dim_head", self.dim_head),
+            ("ff_mult", self.ff_mult),
+            ("lang_dim", self.lang_dim),
+            ("lang_len", self.lang_len),
+        ] {
+            check_range(src, k, v, 1, 4096)?;
+        }
+        check_range(src, "depth", self.depth, 0, 32)?;
+        Ok(())
+    }
+}
