@@ -3,7 +3,7 @@
 //! ±π/4. The frame is open at the top (no lintel), so the planner can reach over it. The door opens towards the camera with its handle on the outer face. Expert: grasp the
 //! handle, swing the door shut along its arc in two poses, let go.
 
-use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle, revolute_with_friction};
+use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
@@ -74,14 +74,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         );
     }
     world.graspable.push(door);
-    let joint = revolute_with_friction(
-        RevoluteJointBuilder::new(-Vector::Z)
-            .local_anchor1(Vector::from_array(HINGE))
-            .local_anchor2(Vector::ZERO)
-            .limits([0.0, 100.0f32.to_radians()])
-            .contacts_enabled(false),
-        4.0,
-    );
+    let joint = super::common::hinge(-Vector::Z, Vector::from_array(HINGE), Some([0.0, 100.0f32.to_radians()]), 4.0);
     world.physics.insert_impulse_joint(frame, door, joint);
     Box::new(CloseDoor { base, frame, door, start: open })
 }
@@ -103,7 +96,7 @@ impl CloseDoor {
 
 impl Task for CloseDoor {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn success(&mut self, world: &World) -> bool {

@@ -2,7 +2,7 @@
 //! base; success when it has turned more than 1.79 rad (RLBench `JointCondition(joint, 1.79)`).
 //! Expert: closed gripper behind the lid's top edge, push it down along its arc, lift away.
 
-use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle, revolute_with_friction};
+use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
@@ -52,15 +52,8 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         ColliderBuilder::cuboid(HX - 0.015, HY - 0.015, 0.001).translation(Vector::new(HX, 0.0, 0.0)),
         [20, 40, 90],
     );
-    let joint = revolute_with_friction(
-        RevoluteJointBuilder::new(-Vector::Y)
-            .local_anchor1(Vector::from_array(HINGE))
-            .local_anchor2(Vector::ZERO)
-            // the hinge's stop is where it opened to: past vertical, gravity holds it there
-            .limits([0.0, open])
-            .contacts_enabled(false),
-        0.5,
-    );
+    // the hinge's stop is where it opened to: past vertical, gravity holds it there
+    let joint = super::common::hinge(-Vector::Y, Vector::from_array(HINGE), Some([0.0, open]), 0.5);
     world.physics.insert_impulse_joint(body, lid, joint);
     Box::new(CloseLaptopLid { base, body, lid, start: open })
 }
@@ -83,7 +76,7 @@ impl CloseLaptopLid {
 
 impl Task for CloseLaptopLid {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn success(&mut self, world: &World) -> bool {

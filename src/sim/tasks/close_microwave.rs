@@ -60,14 +60,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         ColliderBuilder::cuboid(0.012, 0.01, 0.08).translation(Vector::new(0.02, DOOR_W - 0.03, 0.14)),
         [150, 150, 150],
     );
-    let joint = super::common::revolute_with_friction(
-        RevoluteJointBuilder::new(-Vector::Z)
-            .local_anchor1(hinge)
-            .local_anchor2(Vector::ZERO)
-            .limits([0.0, 110.0f32.to_radians()])
-            .contacts_enabled(false),
-        2.0,
-    );
+    let joint = super::common::hinge(-Vector::Z, hinge, Some([0.0, 110.0f32.to_radians()]), 2.0);
     world.physics.insert_impulse_joint(body, door, joint);
     let start_angle = OPEN_ANGLE;
     Box::new(CloseMicrowave { base, body, door, start_angle })
@@ -92,7 +85,7 @@ impl CloseMicrowave {
 
 impl Task for CloseMicrowave {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn success(&mut self, world: &World) -> bool {

@@ -192,6 +192,23 @@ pub fn revolute_with_friction(b: RevoluteJointBuilder, max_torque: f32) -> Revol
     b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, 50.0).motor_max_force(max_torque)
 }
 
+/// The hinge of an articulated part: a revolute joint about `axis` through `anchor` (both in the
+/// parent's frame, the child's origin on the axis), contacts between the two off, and capped
+/// friction.
+pub fn hinge(axis: Vector, anchor: Vector, limits: Option<[f32; 2]>, friction: f32) -> RevoluteJointBuilder {
+    let mut b =
+        RevoluteJointBuilder::new(axis).local_anchor1(anchor).local_anchor2(Vector::ZERO).contacts_enabled(false);
+    if let Some(l) = limits {
+        b = b.limits(l);
+    }
+    revolute_with_friction(b, friction)
+}
+
+/// The templates of a skill without placeholders, owned.
+pub fn owned(templates: &[&str]) -> Vec<String> {
+    templates.iter().map(|s| s.to_string()).collect()
+}
+
 pub fn prismatic_with_friction(b: PrismaticJointBuilder, max_force: f32) -> PrismaticJointBuilder {
     b.motor_model(MotorModel::ForceBased).motor_velocity(0.0, 200.0).motor_max_force(max_force)
 }

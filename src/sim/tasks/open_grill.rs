@@ -80,14 +80,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     }
     world.graspable.push(lid);
     // axis -y: a positive angle lifts the front of the lid
-    let joint = super::common::revolute_with_friction(
-        RevoluteJointBuilder::new(-Vector::Y)
-            .local_anchor1(Vector::from_array(HINGE))
-            .local_anchor2(Vector::ZERO)
-            .limits([0.0, 100.0f32.to_radians()])
-            .contacts_enabled(false),
-        1.0,
-    );
+    let joint = super::common::hinge(-Vector::Y, Vector::from_array(HINGE), Some([0.0, 100.0f32.to_radians()]), 1.0);
     world.physics.insert_impulse_joint(body, lid, joint);
     Box::new(OpenGrill { base, body, lid, start: 0.0 })
 }
@@ -110,7 +103,7 @@ impl OpenGrill {
 
 impl Task for OpenGrill {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn success(&mut self, world: &World) -> bool {

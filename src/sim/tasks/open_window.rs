@@ -5,7 +5,7 @@
 //! open with the closed gripper (holding the handle while swinging the sash made rapier's
 //! joint loop through the gripper blow up now and then).
 
-use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle, revolute_with_friction};
+use super::common::{at, fixed_boxes, gripper_facing, place_base, revolute_angle};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
@@ -66,14 +66,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.physics.insert_impulse_joint(
         frame,
         sash,
-        revolute_with_friction(
-            RevoluteJointBuilder::new(Vector::Z)
-                .local_anchor1(Vector::from_array(HINGE))
-                .local_anchor2(Vector::ZERO)
-                .limits([0.0, 100.0f32.to_radians()])
-                .contacts_enabled(false),
-            1.0,
-        ),
+        super::common::hinge(Vector::Z, Vector::from_array(HINGE), Some([0.0, 100.0f32.to_radians()]), 1.0),
     );
     // the lock: a fixed joint beside the hinge, removed when the handle turns (changing the
     // hinge's limits in place, or its friction, let the sash fly open)
@@ -105,14 +98,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.physics.insert_multibody_joint(
         sash,
         handle,
-        revolute_with_friction(
-            RevoluteJointBuilder::new(-Vector::X)
-                .local_anchor1(Vector::from_array(HUB))
-                .local_anchor2(Vector::ZERO)
-                .limits([0.0, 100.0f32.to_radians()])
-                .contacts_enabled(false),
-            0.3,
-        ),
+        super::common::hinge(-Vector::X, Vector::from_array(HUB), Some([0.0, 100.0f32.to_radians()]), 0.3),
     );
     Box::new(OpenWindow { base, frame, sash, handle, sash_joint, unlocked: false })
 }
@@ -152,7 +138,7 @@ impl OpenWindow {
 
 impl Task for OpenWindow {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn step(&mut self, world: &mut World) {

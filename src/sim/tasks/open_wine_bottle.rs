@@ -60,13 +60,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     let cap = world.add_body(RigidBodyBuilder::dynamic().pose(cap_pose).can_sleep(false).angular_damping(1.0));
     world.add_part(cap, "wine_bottle/cap", upright(CAP_H, CAP_R, CAP_H / 2.0 - 0.005).density(800.0), [150, 30, 40]);
     world.graspable.push(cap);
-    let joint = super::common::revolute_with_friction(
-        RevoluteJointBuilder::new(Vector::Z)
-            .local_anchor1(Vector::new(0.0, 0.0, top))
-            .local_anchor2(Vector::ZERO)
-            .contacts_enabled(false),
-        0.1,
-    );
+    let joint = super::common::hinge(Vector::Z, Vector::new(0.0, 0.0, top), None, 0.1);
     // a multibody (reduced-coordinate) joint: the cap cannot be pulled off the bottle's axis,
     // only turned; with an impulse joint a random grasp could yank it off without unscrewing
     let joint = world.physics.insert_multibody_joint(bottle, cap, joint);
@@ -85,7 +79,7 @@ impl OpenWineBottle {
 
 impl Task for OpenWineBottle {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn step(&mut self, world: &mut World) {

@@ -93,7 +93,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
 
 impl Task for PutKnife {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn success(&mut self, world: &World) -> bool {

@@ -61,14 +61,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
             if i == 0 { [60, 90, 200] } else { [200, 60, 60] },
         );
         world.graspable.push(h);
-        let joint = super::common::revolute_with_friction(
-            RevoluteJointBuilder::new(Vector::Z)
-                .local_anchor1(anchor)
-                .local_anchor2(Vector::ZERO)
-                .limits([-0.2, std::f32::consts::PI])
-                .contacts_enabled(false),
-            0.5,
-        );
+        let joint = super::common::hinge(Vector::Z, anchor, Some([-0.2, std::f32::consts::PI]), 0.5);
         world.physics.insert_impulse_joint(body, h, joint);
         handles.push(h);
     }

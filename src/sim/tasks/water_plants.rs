@@ -141,7 +141,7 @@ impl WaterPlants {
 
 impl Task for WaterPlants {
     fn instructions(&self) -> Vec<String> {
-        TEMPLATES.iter().map(|s| s.to_string()).collect()
+        super::common::owned(&TEMPLATES)
     }
 
     fn step(&mut self, world: &mut World) {
