@@ -79,3 +79,7 @@ mod tests {
         assert_eq!(leftovers.len(), 1, "no temporary file left behind");
     }
 }
+
+/// Tests that change environment variables hold this, so they do not race each other.
+#[cfg(test)]
+pub(crate) static ENV_LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
