@@ -27,6 +27,20 @@ pub struct ModelConfig {
     /// Language token width (all-MiniLM-L6-v2: 384) and the padded instruction length.
     pub lang_dim: usize,
     pub lang_len: usize,
+    /// SEP: slots of the skill bank (N_b) and the LoRA rank (N_r). The paper gives neither
+    /// number; 32 slots hold every skill of the long setting with room for paraphrase slots.
+    #[serde(default = "default_bank_slots")]
+    pub bank_slots: usize,
+    #[serde(default = "default_lora_rank")]
+    pub lora_rank: usize,
+}
+
+fn default_bank_slots() -> usize {
+    32
+}
+
+fn default_lora_rank() -> usize {
+    4
 }
 
 impl ModelConfig {
@@ -65,6 +79,8 @@ impl ModelConfig {
             ("ff_mult", self.ff_mult),
             ("lang_dim", self.lang_dim),
             ("lang_len", self.lang_len),
+            ("bank_slots", self.bank_slots),
+            ("lora_rank", self.lora_rank),
         ] {
             check_range(src, k, v, 1, 4096)?;
         }

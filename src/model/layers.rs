@@ -5,6 +5,7 @@
 //! is written from `mean`/`sqr`/`sqrt`, and attention uses `ops::softmax` (checked correct). A
 //! finite-difference test in f64 covers every layer.
 
+use super::sep::{AttnLora, Codes, Lora};
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
 
@@ -73,6 +74,7 @@ pub struct Attention {
     to_out: Linear,
     heads: usize,
     dim_head: usize,
+    lora: Option<AttnLora>,
 }
 
 impl Attention {
@@ -92,11 +94,42 @@ impl Attention {
             to_out: candle_nn::linear(inner, out_dim, vb.pp("to_out"))?,
             heads,
             dim_head,
+            lora: None,
         })
+    }
+
+    /// Add SEP's skill-specific LoRA (`slots` of rank `rank`) on `W_q, W_k, W_v, W_o`, under `vb`.
+    pub fn with_lora(mut self, slots: usize, rank: usize, vb: VarBuilder) -> Result<Self> {
+        let (q_dim, c_dim) = (self.to_q.weight().dim(1)?, self.to_k.weight().dim(1)?);
+        let inner = self.heads * self.dim_head;
+        let out = self.to_out.weight().dim(0)?;
+        self.lora = Some(AttnLora {
+            q: Lora::new(slots, q_dim, inner, rank, vb.pp("to_q"))?,
+            k: Lora::new(slots, c_dim, inner, rank, vb.pp("to_k"))?,
+            v: Lora::new(slots, c_dim, inner, rank, vb.pp("to_v"))?,
+            o: Lora::new(slots, inner, out, rank, vb.pp("to_out"))?,
+        });
+        Ok(self)
     }
 
     /// `[b, n, q_dim]` x `[b, m, c_dim]` -> `[b, n, out_dim]`.
     pub fn forward(&self, queries: &Tensor, context: &Tensor) -> Result<Tensor> {
+        self.forward_coded(queries, context, None)
+    }
+
+    /// As [`Attention::forward`], adding each sample's skill LoRA when `codes` is given (Eq. 14).
+    pub fn forward_coded(&self, queries: &Tensor, context: &Tensor, codes: Option<&Codes>) -> Result<Tensor> {
+        let lora = match (&self.lora, codes) {
+            (Some(l), Some(c)) => Some((l, c)),
+            _ => None,
+        };
+        let proj = |lin: &Linear, x: &Tensor, pick: fn(&AttnLora) -> &Lora| -> Result<Tensor> {
+            let y = lin.forward(x)?;
+            match lora {
+                Some((l, c)) => y + pick(l).forward(x, c)?,
+                None => Ok(y),
+            }
+        };
         let (b, n, _) = queries.dims3()?;
         let (b2, m, _) = context.dims3()?;
         if b != b2 {
@@ -105,14 +138,14 @@ impl Attention {
         let (h, d) = (self.heads, self.dim_head);
         let split =
             |t: Tensor, len: usize| -> Result<Tensor> { t.reshape((b, len, h, d))?.transpose(1, 2)?.contiguous() };
-        let q = split(self.to_q.forward(queries)?, n)?;
-        let k = split(self.to_k.forward(context)?, m)?;
-        let v = split(self.to_v.forward(context)?, m)?;
+        let q = split(proj(&self.to_q, queries, |l| &l.q)?, n)?;
+        let k = split(proj(&self.to_k, context, |l| &l.k)?, m)?;
+        let v = split(proj(&self.to_v, context, |l| &l.v)?, m)?;
         let scale = (d as f64).powf(-0.5);
         let att = (q.matmul(&k.t()?)? * scale)?;
         let att = candle_nn::ops::softmax(&att, D::Minus1)?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, h * d))?;
-        self.to_out.forward(&out)
+        proj(&self.to_out, &out, |l| &l.o)
     }
 }
 
@@ -129,6 +162,12 @@ mod tests {
         let map = VarMap::new();
         let vb = VarBuilder::from_varmap(&map, DType::F64, &dev);
         let f = build(vb).unwrap();
+        // move every variable off its initial value (LoRA's B starts at zero, LayerNorm at 1 and 0),
+        // so that no gradient is checked only where it is trivially zero
+        for var in map.all_vars() {
+            let t = var.as_tensor();
+            var.set(&(t + Tensor::randn(0.0f64, 0.3, t.shape(), &dev).unwrap()).unwrap()).unwrap();
+        }
         let x = Var::from_tensor(&Tensor::randn(0.0f64, 1.0, input_shape, &dev).unwrap()).unwrap();
         let y = f(x.as_tensor()).unwrap();
         let w = Tensor::randn(0.0f64, 1.0, y.shape(), &dev).unwrap();
@@ -195,6 +234,19 @@ mod tests {
                 let ctx = Tensor::randn(0.0f64, 1.0, (2, 5, 3), &Device::Cpu)?;
                 let att = Attention::new(4, 3, 2, 3, 4, vb)?;
                 Ok(Box::new(move |x: &Tensor| att.forward(x, &ctx)))
+            },
+            &[2, 3, 4],
+        );
+    }
+
+    #[test]
+    fn lora_attention_gradients_are_right() {
+        grad_check(
+            &|vb| {
+                let ctx = Tensor::randn(0.0f64, 1.0, (2, 5, 3), &Device::Cpu)?;
+                let att = Attention::new(4, 3, 2, 3, 4, vb.pp("att"))?.with_lora(2, 2, vb.pp("lora"))?;
+                let codes = Codes::new(&[1, 0], &Device::Cpu)?;
+                Ok(Box::new(move |x: &Tensor| att.forward_coded(x, &ctx, Some(&codes))))
             },
             &[2, 3, 4],
         );

@@ -9,9 +9,17 @@
 //! Simplifications for the CPU: the input and patch layers are linear (PerAct's Conv3d k1 and
 //! k5-s5 are exactly that on a voxel grid), the upsampling is a linear unpatchify instead of
 //! Conv3d + trilinear, and the pooled head uses max pools of the fused features and the latents
-//! instead of spatial soft-argmax features. SEP's skill latents and LoRA come next.
+//! instead of spatial soft-argmax features.
+//!
+//! With SEP (`PerceiverIO::new(.., sep = true, ..)`), the shared latents give way to `bank_slots`
+//! skill-specific latent arrays `sep.latents.{h}` and every attention block (encoder cross,
+//! self, decoder) gets skill-specific LoRA `sep.lora.<block>.<proj>.{h}.{a,b}` (see `sep.rs`); each
+//! sample of a batch picks its slot by its skill code. As in PerAct, the latents are the queries of
+//! the encoder cross-attention (the paper's Eq. 13 writes the inputs as queries; its shapes are
+//! those of the decoder). Parameter groups for freezing: [`Group`].
 
 use super::layers::{Attention, FeedForward, LayerNorm};
+use super::sep::Codes;
 use crate::config::ModelConfig;
 use crate::voxel::{CHANNELS, ROTATION_BINS};
 use candle_core::{Module, Result, Tensor, D};
@@ -52,11 +60,16 @@ impl Block {
         })
     }
 
-    fn forward(&self, x: &Tensor, ctx: Option<&Tensor>) -> Result<Tensor> {
+    fn with_lora(mut self, slots: usize, rank: usize, vb: VarBuilder) -> Result<Self> {
+        self.attn = self.attn.with_lora(slots, rank, vb)?;
+        Ok(self)
+    }
+
+    fn forward(&self, x: &Tensor, ctx: Option<&Tensor>, codes: Option<&Codes>) -> Result<Tensor> {
         let q = self.norm_q.forward(x)?;
         let a = match (ctx, &self.norm_ctx) {
-            (Some(c), Some(n)) => self.attn.forward(&q, &n.forward(c)?)?,
-            _ => self.attn.forward(&q, &q)?,
+            (Some(c), Some(n)) => self.attn.forward_coded(&q, &n.forward(c)?, codes)?,
+            _ => self.attn.forward_coded(&q, &q, codes)?,
         };
         let x = (x + a)?;
         &x + self.ff.forward(&self.norm_ff.forward(&x)?)?
@@ -84,6 +97,46 @@ pub struct QTargets {
 }
 
 #[derive(Debug, Clone)]
+enum Latents {
+    Shared(Tensor),
+    Skill(Vec<Tensor>),
+}
+
+/// Which part of the model a variable belongs to (for freezing in continual stages).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Group {
+    /// The latent trunk: encoder cross-attention, self-attention blocks, decoder attention (their
+    /// projections, feed-forwards and norms) and PerAct's shared latents.
+    Trunk,
+    /// Input, patch, proprio and language layers, positions, unpatchify, fusion and the heads.
+    Io,
+    /// SEP slot `h`: its latents and its LoRA on every attention block.
+    Slot(usize),
+}
+
+impl Group {
+    pub fn of(name: &str) -> Group {
+        if let Some(rest) = name.strip_prefix("sep.") {
+            // sep.latents.{h} | sep.lora.<block...>.<proj>.{h}.{a|b}
+            let parts: Vec<&str> = rest.split('.').collect();
+            let h = if parts[0] == "latents" { parts.get(1) } else { parts.iter().rev().nth(1) };
+            if let Some(h) = h.and_then(|h| h.parse().ok()) {
+                return Group::Slot(h);
+            }
+        }
+        let trunk = name == "latents"
+            || name.starts_with("cross_attn.")
+            || name.starts_with("self_attn")
+            || name.starts_with("decoder.");
+        if trunk {
+            Group::Trunk
+        } else {
+            Group::Io
+        }
+    }
+}
+
+#[derive(Debug, Clone)]
 pub struct PerceiverIO {
     cfg: ModelConfig,
     input: Linear,
@@ -91,7 +144,8 @@ pub struct PerceiverIO {
     proprio: Linear,
     lang: Linear,
     pos: Tensor,
-    latents: Tensor,
+    /// PerAct's shared latents, or SEP's skill latents (one per slot).
+    latents: Latents,
     cross: Block,
     blocks: Vec<Block>,
     decoder_norm_q: LayerNorm,
@@ -105,22 +159,44 @@ pub struct PerceiverIO {
 }
 
 impl PerceiverIO {
-    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+    /// The model of `cfg`, with SEP's skill latents and LoRA when `sep`.
+    pub fn new(cfg: &ModelConfig, sep: bool, vb: VarBuilder) -> Result<Self> {
         let (f, td, p) = (cfg.voxel_features, cfg.token_dim, cfg.patch);
         let seq = cfg.lang_len + cfg.tokens();
         let init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+        let (slots, rank) = (cfg.bank_slots, cfg.lora_rank);
+        let lora_vb = vb.pp("sep.lora");
+        let lora = |b: Block, name: &str| if sep { b.with_lora(slots, rank, lora_vb.pp(name)) } else { Ok(b) };
         let blocks = (0..cfg.depth)
             .map(|i| {
-                Block::new(
+                let b = Block::new(
                     cfg.latent_dim,
                     None,
                     cfg.self_heads,
                     cfg.dim_head,
                     cfg.ff_mult,
                     vb.pp(format!("self_attn{i}")),
-                )
+                )?;
+                lora(b, &format!("self_attn{i}"))
             })
             .collect::<Result<Vec<_>>>()?;
+        let latents = if sep {
+            let shape = (cfg.latents, cfg.latent_dim);
+            Latents::Skill(
+                (0..slots)
+                    .map(|h| vb.pp("sep.latents").get_with_hints(shape, &h.to_string(), init))
+                    .collect::<Result<Vec<_>>>()?,
+            )
+        } else {
+            Latents::Shared(vb.get_with_hints((cfg.latents, cfg.latent_dim), "latents", init)?)
+        };
+        let mut decoder =
+            Attention::new(td, cfg.latent_dim, cfg.cross_heads, cfg.dim_head, td, vb.pp("decoder.attn"))?;
+        if sep {
+            decoder = decoder.with_lora(slots, rank, lora_vb.pp("decoder"))?;
+        }
+        let cross =
+            Block::new(cfg.latent_dim, Some(td), cfg.cross_heads, cfg.dim_head, cfg.ff_mult, vb.pp("cross_attn"))?;
         Ok(PerceiverIO {
             cfg: cfg.clone(),
             input: candle_nn::linear(CHANNELS, f, vb.pp("input"))?,
@@ -128,19 +204,12 @@ impl PerceiverIO {
             proprio: candle_nn::linear(4, td / 2, vb.pp("proprio"))?,
             lang: candle_nn::linear(cfg.lang_dim, td, vb.pp("lang"))?,
             pos: vb.get_with_hints((1, seq, td), "pos", init)?,
-            latents: vb.get_with_hints((cfg.latents, cfg.latent_dim), "latents", init)?,
-            cross: Block::new(
-                cfg.latent_dim,
-                Some(td),
-                cfg.cross_heads,
-                cfg.dim_head,
-                cfg.ff_mult,
-                vb.pp("cross_attn"),
-            )?,
+            latents,
+            cross: lora(cross, "cross_attn")?,
             blocks,
             decoder_norm_q: LayerNorm::new(td, vb.pp("decoder.norm_q"))?,
             decoder_norm_ctx: LayerNorm::new(cfg.latent_dim, vb.pp("decoder.norm_ctx"))?,
-            decoder: Attention::new(td, cfg.latent_dim, cfg.cross_heads, cfg.dim_head, td, vb.pp("decoder.attn"))?,
+            decoder,
             unpatch: candle_nn::linear(td, p * p * p * f, vb.pp("unpatch"))?,
             fuse: candle_nn::linear(2 * f, f, vb.pp("fuse"))?,
             trans_head: candle_nn::linear(f, 1, vb.pp("trans_head"))?,
@@ -149,8 +218,17 @@ impl PerceiverIO {
         })
     }
 
-    /// `voxels [b, 10, n, n, n]`, `proprio [b, 4]`, `lang [b, lang_len, lang_dim]`.
-    pub fn forward(&self, voxels: &Tensor, proprio: &Tensor, lang: &Tensor) -> Result<QOutput> {
+    pub fn has_sep(&self) -> bool {
+        matches!(self.latents, Latents::Skill(_))
+    }
+
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// `voxels [b, 10, n, n, n]`, `proprio [b, 4]`, `lang [b, lang_len, lang_dim]`; `codes` are
+    /// the samples' skill codes, required with SEP and ignored without.
+    pub fn forward(&self, voxels: &Tensor, proprio: &Tensor, lang: &Tensor, codes: Option<&Codes>) -> Result<QOutput> {
         let c = &self.cfg;
         let (n, p, f) = (c.grid, c.patch, c.voxel_features);
         let (b, ch, nx, ny, nz) = voxels.dims5()?;
@@ -173,13 +251,26 @@ impl PerceiverIO {
         let lang = self.lang.forward(lang)?;
         let seq = Tensor::cat(&[&lang, &tokens], 1)?.broadcast_add(&self.pos)?;
         // latents
-        let mut x = self.latents.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?;
-        x = self.cross.forward(&x, Some(&seq))?;
+        let (mut x, codes) = match (&self.latents, codes) {
+            (Latents::Shared(l), _) => (l.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?, None),
+            (Latents::Skill(per), Some(codes)) => {
+                if codes.index.dim(0)? != b {
+                    candle_core::bail!("{} skill codes for a batch of {b}", codes.index.dim(0)?);
+                }
+                (codes.gather(per)?, Some(codes))
+            }
+            (Latents::Skill(_), None) => candle_core::bail!("a model with SEP needs the samples' skill codes"),
+        };
+        x = self.cross.forward(&x, Some(&seq), codes)?;
         for blk in &self.blocks {
-            x = blk.forward(&x, None)?;
+            x = blk.forward(&x, None, codes)?;
         }
         // decoder back to the tokens (no residual), language outputs dropped
-        let dec = self.decoder.forward(&self.decoder_norm_q.forward(&seq)?, &self.decoder_norm_ctx.forward(&x)?)?;
+        let dec = self.decoder.forward_coded(
+            &self.decoder_norm_q.forward(&seq)?,
+            &self.decoder_norm_ctx.forward(&x)?,
+            codes,
+        )?;
         let dec = dec.narrow(1, c.lang_len, t)?;
         // unpatchify to the grid and fuse with the input features
         let up = self
@@ -242,15 +333,15 @@ mod tests {
         let dev = Device::Cpu;
         let cfg = ModelConfig::tiny();
         let map = VarMap::new();
-        let m = PerceiverIO::new(&cfg, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
         let (v, p, l, _) = batch(&cfg, 2, &dev);
-        let out = m.forward(&v, &p, &l).unwrap();
+        let out = m.forward(&v, &p, &l, None).unwrap();
         assert_eq!(out.translation.dims(), &[2, 16 * 16 * 16]);
         assert_eq!(out.rotation.dims(), &[2, 3, 72]);
         assert_eq!(out.gripper.dims(), &[2, 2]);
         assert_eq!(out.collision.dims(), &[2, 2]);
         let bad = Tensor::zeros((2, 10, 8, 8, 8), DType::F32, &dev).unwrap();
-        let err = m.forward(&bad, &p, &l).unwrap_err().to_string();
+        let err = m.forward(&bad, &p, &l, None).unwrap_err().to_string();
         assert!(err.contains("want [b, 10, 16, 16, 16]"), "{err}");
     }
 
@@ -278,15 +369,15 @@ mod tests {
         let dev = Device::Cpu;
         let cfg = ModelConfig::tiny();
         let map = VarMap::new();
-        let m = PerceiverIO::new(&cfg, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
         let (v, p, l, t) = batch(&cfg, 2, &dev);
         let mut opt = Lamb::new(&map, LambConfig { lr: 5e-3, ..LambConfig::default() }, &|_| true).unwrap();
-        let first = q_loss(&m.forward(&v, &p, &l).unwrap(), &t).unwrap().to_scalar::<f32>().unwrap();
+        let first = q_loss(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap().to_scalar::<f32>().unwrap();
         for _ in 0..30 {
-            let loss = q_loss(&m.forward(&v, &p, &l).unwrap(), &t).unwrap();
+            let loss = q_loss(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap();
             opt.backward_step(&loss).unwrap();
         }
-        let last = q_loss(&m.forward(&v, &p, &l).unwrap(), &t).unwrap().to_scalar::<f32>().unwrap();
+        let last = q_loss(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap().to_scalar::<f32>().unwrap();
         assert!(first.is_finite() && last.is_finite());
         assert!(last < first * 0.5, "loss {first} -> {last}");
     }
@@ -296,7 +387,7 @@ mod tests {
         let dev = Device::Cpu;
         let cfg = ModelConfig::tiny();
         let map = VarMap::new();
-        PerceiverIO::new(&cfg, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
+        PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
         let mut names: Vec<String> = map.data().lock().unwrap().keys().cloned().collect();
         names.sort();
         let block = |p: &str, ctx: bool| {
@@ -357,5 +448,48 @@ mod tests {
         want.extend(["trans_head.bias", "trans_head.weight", "unpatch.bias", "unpatch.weight"].map(String::from));
         want.sort();
         assert_eq!(names, want);
+    }
+
+    #[test]
+    fn sep_slots_are_isolated_and_grouped() {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::tiny();
+        let map = VarMap::new();
+        let m = PerceiverIO::new(&cfg, true, VarBuilder::from_varmap(&map, DType::F32, &dev)).unwrap();
+        assert!(m.has_sep());
+        let names: Vec<String> = map.data().lock().unwrap().keys().cloned().collect();
+        assert!(!names.contains(&"latents".to_string()));
+        // every slot: its latents + (q, k, v, out) x (a, b) on cross, self_attn0 and the decoder
+        for h in 0..cfg.bank_slots {
+            let mine: Vec<&String> = names.iter().filter(|n| Group::of(n) == Group::Slot(h)).collect();
+            assert_eq!(mine.len(), 1 + 3 * 4 * 2, "slot {h}: {mine:?}");
+        }
+        assert_eq!(Group::of("sep.lora.self_attn0.to_q.3.a"), Group::Slot(3));
+        assert_eq!(Group::of("sep.latents.2"), Group::Slot(2));
+        assert_eq!(Group::of("self_attn0.ff.up.weight"), Group::Trunk);
+        assert_eq!(Group::of("decoder.attn.to_q.weight"), Group::Trunk);
+        assert_eq!(Group::of("trans_head.bias"), Group::Io);
+        let (v, p, l, t) = batch(&cfg, 2, &dev);
+        assert!(m.forward(&v, &p, &l, None).is_err(), "SEP without codes must fail");
+        // a batch of skill 0 and 2 gives no gradient to slots 1 and 3
+        let codes = Codes::new(&[0, 2], &dev).unwrap();
+        let loss = q_loss(&m.forward(&v, &p, &l, Some(&codes)).unwrap(), &t).unwrap();
+        let grads = loss.backward().unwrap();
+        let data = map.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            let g = grads.get(var.as_tensor());
+            match Group::of(name) {
+                Group::Slot(1) | Group::Slot(3) => assert!(g.is_none(), "{name} got a gradient"),
+                // A of a fresh slot gets none through B = 0 only in value, not in graph
+                _ => assert!(g.is_some(), "{name} got no gradient"),
+            }
+        }
+        drop(data);
+        // the samples' outputs depend on their own slot: swapping codes changes them
+        let a = m.forward(&v, &p, &l, Some(&codes)).unwrap().translation;
+        let b = m.forward(&v, &p, &l, Some(&Codes::new(&[1, 2], &dev).unwrap())).unwrap().translation;
+        let d0 = (a.get(0).unwrap() - b.get(0).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d1 = (a.get(1).unwrap() - b.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        assert!(d0 > 0.0 && d1 == 0.0, "{d0} {d1}");
     }
 }
