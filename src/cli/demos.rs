@@ -76,34 +76,13 @@ pub fn select_skills(suite: &str, skills: Option<&str>) -> anyhow::Result<Vec<&'
     }
 }
 
-/// Run `f(i)` for i in 0..n on `threads` workers, keeping the order.
-fn parallel_map<T: Send>(n: usize, threads: usize, f: &(dyn Fn(usize) -> T + Sync)) -> Vec<T> {
-    let next = std::sync::atomic::AtomicUsize::new(0);
-    let results: Vec<std::sync::Mutex<Option<T>>> = (0..n).map(|_| std::sync::Mutex::new(None)).collect();
-    std::thread::scope(|s| {
-        for _ in 0..threads.max(1) {
-            s.spawn(|| loop {
-                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                if i >= n {
-                    break;
-                }
-                let r = f(i);
-                if let Ok(mut slot) = results[i].lock() {
-                    *slot = Some(r);
-                }
-            });
-        }
-    });
-    results.into_iter().filter_map(|m| m.into_inner().ok().flatten()).collect()
-}
-
 fn run_parallel<T: Send>(
     jobs: Vec<(&'static SkillSpec, usize, u64)>,
     threads: usize,
     cfg: &SimConfig,
     f: fn(&'static SkillSpec, &SimConfig, usize, u64) -> T,
 ) -> Vec<T> {
-    parallel_map(jobs.len(), threads, &|i| {
+    crate::util::parallel_map(jobs.len(), threads, &|i| {
         let (spec, v, seed) = jobs[i];
         f(spec, cfg, v, seed)
     })
@@ -253,7 +232,7 @@ fn record(
         }
     }
     let t0 = std::time::Instant::now();
-    let results = parallel_map(jobs.len(), threads, &|i| -> anyhow::Result<(IndexEntry, bool)> {
+    let results = crate::util::parallel_map(jobs.len(), threads, &|i| -> anyhow::Result<(IndexEntry, bool)> {
         let (spec, v, seed, path) = &jobs[i];
         let entry = |ep: &Episode, bytes: u64| IndexEntry {
             skill: spec.name,

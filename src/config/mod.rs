@@ -5,9 +5,11 @@
 //! `nbagent` works from any directory. A path given on the command line always wins.
 
 pub mod model;
+pub mod setting;
 pub mod sim;
 
 pub use model::ModelConfig;
+pub use setting::Setting;
 pub use sim::SimConfig;
 
 use serde::de::DeserializeOwned;

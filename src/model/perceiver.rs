@@ -296,15 +296,28 @@ impl PerceiverIO {
 
 /// PerAct's loss: cross-entropy of each head, summed, each averaged over the batch.
 pub fn q_loss(out: &QOutput, t: &QTargets) -> Result<Tensor> {
+    let [a, b, c, d] = q_loss_parts(out, t)?;
+    ((a + b)? + (c + d)?)
+}
+
+/// The four terms of [`q_loss`]: translation, rotation (the three axes summed), gripper, collision.
+pub fn q_loss_parts(out: &QOutput, t: &QTargets) -> Result<[Tensor; 4]> {
     let ce = candle_nn::loss::cross_entropy;
-    let mut loss = ce(&out.translation, &t.voxel)?;
+    let trans = ce(&out.translation, &t.voxel)?;
+    let mut rot: Option<Tensor> = None;
     for axis in 0..3 {
         let logits = out.rotation.narrow(1, axis, 1)?.squeeze(1)?.contiguous()?;
         let target = t.rotation.narrow(1, axis, 1)?.squeeze(1)?.contiguous()?;
-        loss = (loss + ce(&logits, &target)?)?;
+        let l = ce(&logits, &target)?;
+        rot = Some(match rot {
+            Some(r) => (r + l)?,
+            None => l,
+        });
     }
-    loss = (loss + ce(&out.gripper.contiguous()?, &t.gripper)?)?;
-    loss + ce(&out.collision.contiguous()?, &t.collision)?
+    let rot = rot.expect("three axes");
+    let grip = ce(&out.gripper.contiguous()?, &t.gripper)?;
+    let coll = ce(&out.collision.contiguous()?, &t.collision)?;
+    Ok([trans, rot, grip, coll])
 }
 
 #[cfg(test)]

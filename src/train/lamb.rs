@@ -4,6 +4,7 @@
 //! eps 1e-6, weight decay 1e-6. candle-nn has no LAMB, and its AdamW hides its moments, which a
 //! checkpoint must hold: here they are public, in variable-name order.
 
+use candle_core::backprop::GradStore;
 use candle_core::{Result, Tensor, Var};
 use candle_nn::VarMap;
 
@@ -47,12 +48,33 @@ impl Lamb {
         self.params.iter().map(|p| p.1.as_tensor().elem_count()).sum()
     }
 
-    /// One step from the gradients of `loss`.
+    /// One step from the gradients of `loss` at the configured learning rate, no clipping.
     pub fn backward_step(&mut self, loss: &Tensor) -> Result<()> {
         let grads = loss.backward()?;
+        self.step(&grads, self.cfg.lr, 0.0).map(|_| ())
+    }
+
+    /// Global L2 norm of the trainable variables' gradients.
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut sq = 0f64;
+        for (_, var, _, _) in &self.params {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            }
+        }
+        Ok(sq.sqrt())
+    }
+
+    /// One step at learning rate `lr`; when `clip > 0` the gradients are scaled so that their
+    /// global norm is at most `clip` (torch's `clip_grad_norm_`). Returns the norm before clipping.
+    pub fn step(&mut self, grads: &GradStore, lr: f64, clip: f64) -> Result<f64> {
+        let norm = self.grad_norm(grads)?;
+        let scale = if clip > 0.0 && norm > clip { clip / (norm + 1e-6) } else { 1.0 };
         let c = self.cfg;
         for (_, var, m, v) in self.params.iter_mut() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let g = if scale != 1.0 { (g * scale)? } else { g.clone() };
+            let g = &g;
             *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
             *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
             let w = var.as_tensor();
@@ -64,10 +86,10 @@ impl Lamb {
                 w.sqr()?.sum_all()?.sqrt()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?.clamp(0.0, 10.0);
             let s_norm = step.sqr()?.sum_all()?.sqrt()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
             let trust = if w_norm == 0.0 || s_norm == 0.0 { 1.0 } else { w_norm / s_norm };
-            var.set(&(w - (step * (c.lr * trust))?)?)?;
+            var.set(&(w - (step * (lr * trust))?)?)?;
         }
         self.steps += 1;
-        Ok(())
+        Ok(norm)
     }
 }
 
@@ -131,5 +153,22 @@ mod tests {
         assert!(last < first * 0.01, "{first} -> {last}");
         let b_now: Vec<f32> = map.data().lock().unwrap()["frozen.b"].as_tensor().to_vec1().unwrap();
         assert_eq!(b_now, vec![1.0; 4]);
+    }
+
+    #[test]
+    fn clipping_scales_the_gradient_to_the_bound() {
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F64, &dev);
+        vb.get_with_hints(2, "w", candle_nn::Init::Const(0.0)).unwrap();
+        map.data().lock().unwrap()["w"].set(&Tensor::new(&[3.0f64, -4.0], &dev).unwrap()).unwrap();
+        let mut opt = Lamb::new(&map, LambConfig { lr: 0.1, weight_decay: 0.0, ..LambConfig::default() }, &|_| true).unwrap();
+        // grad = 2w = (6, -8), norm 10; clipped to 1 -> (0.6, -0.8): the first moment is 0.1 of that
+        let loss = map.data().lock().unwrap()["w"].as_tensor().sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let norm = opt.step(&grads, 0.1, 1.0).unwrap();
+        assert!((norm - 10.0).abs() < 1e-9);
+        let m: Vec<f64> = opt.params[0].2.to_vec1().unwrap();
+        assert!((m[0] - 0.06).abs() < 1e-6 && (m[1] + 0.08).abs() < 1e-6, "{m:?}");
     }
 }

@@ -3,3 +3,4 @@
 pub mod lamb;
 
 pub use lamb::{Lamb, LambConfig};
+pub mod data;

@@ -1,0 +1,241 @@
+//! Training samples: the recorded episodes of a list of skills, their PerAct pairs, and batches
+//! (SE(3) augmentation, voxelisation, language features, discrete targets).
+//!
+//! Sampling is balanced as PerAct's per-task replay buffers are: a sample draws a skill
+//! uniformly, then an episode of it, then one of its pairs. Each iteration's draws come from an
+//! RNG seeded by (seed, stage, iteration), so a resumed run draws exactly what an uninterrupted
+//! one would without saving any RNG state.
+
+use crate::data::episode::Episode;
+use crate::data::pairs::{training_pairs, Pair};
+use crate::lang::{Encoded, TextEncoder};
+use crate::model::perceiver::QTargets;
+use crate::sim::{Camera, Intrinsics, Pose};
+use crate::voxel::{ActionBins, GridSpec, VoxelGrid, CHANNELS};
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+/// One front-camera observation kept for training: depth and colour (points are made per batch).
+#[derive(Debug, Clone)]
+pub struct Obs {
+    pub step: usize,
+    pub depth: Vec<f32>,
+    pub rgb: Vec<u8>,
+}
+
+/// An episode reduced to what training reads.
+#[derive(Debug, Clone)]
+pub struct TrainEpisode {
+    pub file: PathBuf,
+    pub instruction: String,
+    pub camera: Camera,
+    pub obs: Vec<Obs>,
+    pub pairs: Vec<Pair>,
+}
+
+impl TrainEpisode {
+    pub fn from_episode(ep: &Episode, file: &Path) -> Result<TrainEpisode> {
+        let f = &ep.frames;
+        let k = f.intrinsics;
+        let camera = Camera {
+            name: "front".into(),
+            intrinsics: Intrinsics { width: f.width, height: f.height, fx: k[0], fy: k[4], cx: k[2], cy: k[5] },
+            pose: Pose::from_mat4(rapier3d::glamx::Mat4::from_cols_array(&f.extrinsics)),
+        };
+        let pairs = training_pairs(ep);
+        let mut need: Vec<usize> = pairs.iter().map(|p| p.obs_step).collect();
+        need.sort_unstable();
+        need.dedup();
+        let px = f.width * f.height;
+        let mut obs = Vec::with_capacity(need.len());
+        for step in need {
+            let Some(i) = f.steps.iter().position(|&s| s == step) else {
+                bail!("{}: no recorded frame at step {step}, which a training pair observes", file.display());
+            };
+            obs.push(Obs {
+                step,
+                depth: f.depth[i * px..(i + 1) * px].to_vec(),
+                rgb: f.rgb[i * px * 3..(i + 1) * px * 3].to_vec(),
+            });
+        }
+        Ok(TrainEpisode { file: file.to_path_buf(), instruction: ep.instruction.clone(), camera, obs, pairs })
+    }
+
+    fn obs_at(&self, step: usize) -> &Obs {
+        let i = self.obs.binary_search_by_key(&step, |o| o.step).expect("observations cover every pair");
+        &self.obs[i]
+    }
+
+    /// World points of an observation (NaN where nothing was seen).
+    pub fn points(&self, o: &Obs) -> Vec<[f32; 3]> {
+        let frame = crate::sim::Frame {
+            width: self.camera.intrinsics.width,
+            height: self.camera.intrinsics.height,
+            rgb: Vec::new(),
+            depth: o.depth.clone(),
+            seg: Vec::new(),
+        };
+        self.camera.world_points(&frame)
+    }
+}
+
+/// The episodes of one skill.
+#[derive(Debug, Clone)]
+pub struct SkillData {
+    pub skill: String,
+    pub episodes: Vec<TrainEpisode>,
+}
+
+/// `data/<suite>/<skill>/train/ep_NNNN.safetensors` for the first `n` episodes.
+pub fn episode_files(data: &Path, skill: &str, n: usize) -> Result<Vec<PathBuf>> {
+    let spec = crate::sim::tasks::lookup(skill)?;
+    let dir = data.join(spec.suite.name()).join(skill).join("train");
+    let mut files: Vec<PathBuf> = std::fs::read_dir(&dir)
+        .with_context(|| format!("no training demos for {skill} in {} (run `nbagent demos` first)", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "safetensors"))
+        .collect();
+    files.sort();
+    if files.len() < n {
+        bail!(
+            "{skill}: {} needs {n} training episodes, found {} (run `nbagent demos --skills {skill} --episodes {n}`)",
+            dir.display(),
+            files.len()
+        );
+    }
+    files.truncate(n);
+    Ok(files)
+}
+
+/// Read episodes (in parallel) and reduce them for training.
+pub fn load_skill(data: &Path, skill: &str, n: usize, threads: usize) -> Result<SkillData> {
+    let files = episode_files(data, skill, n)?;
+    let episodes = crate::util::parallel_map(files.len(), threads.max(1), &|i| -> Result<TrainEpisode> {
+        let f = &files[i];
+        let ep = Episode::read(f)?;
+        if ep.skill != skill {
+            bail!("{}: an episode of {} in the folder of {skill}", f.display(), ep.skill);
+        }
+        TrainEpisode::from_episode(&ep, f)
+    })
+    .into_iter()
+    .collect::<Result<Vec<_>>>()?;
+    Ok(SkillData { skill: skill.to_string(), episodes })
+}
+
+/// One drawn sample before batching.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// Index into the skill list given to [`Batcher::batch`].
+    pub skill: usize,
+    pub voxels: Vec<f32>,
+    pub proprio: [f32; 4],
+    pub lang: Arc<Encoded>,
+    pub target: crate::voxel::DiscreteAction,
+}
+
+/// A batch as the model takes it.
+pub struct Batch {
+    pub voxels: Tensor,
+    pub proprio: Tensor,
+    pub lang: Tensor,
+    pub targets: QTargets,
+    pub samples: Vec<Sample>,
+}
+
+/// Draws samples and builds batches on one grid.
+pub struct Batcher {
+    pub spec: GridSpec,
+    grid: VoxelGrid,
+}
+
+impl Batcher {
+    pub fn new(grid: usize) -> Result<Batcher> {
+        let spec = GridSpec::rlbench(grid)?;
+        Ok(Batcher { spec, grid: VoxelGrid::new(spec) })
+    }
+
+    /// One sample of `data[skill]`, augmented when asked (a target outside the grid after all
+    /// tries keeps the original, which is inside by construction of the demos).
+    pub fn sample(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        data: &SkillData,
+        skill: usize,
+        augment: bool,
+        enc: &TextEncoder,
+    ) -> Result<Sample> {
+        let ep = &data.episodes[rng.random_range(0..data.episodes.len())];
+        let pair = ep.pairs[rng.random_range(0..ep.pairs.len())];
+        let o = ep.obs_at(pair.obs_step);
+        let mut points = ep.points(o);
+        let action = if augment {
+            crate::data::augment::augment(rng, &self.spec, &mut points, &pair.action).0
+        } else {
+            pair.action
+        };
+        let bins = ActionBins::new(self.spec);
+        let Some(target) = bins.discretize(&action) else {
+            bail!("{}: a keyframe target at {:?} lies outside the workspace grid", ep.file.display(), action.position);
+        };
+        let voxels = self.grid.voxelize(&points, &o.rgb)?.to_vec();
+        let lang = enc.encode(&ep.instruction)?;
+        Ok(Sample { skill, voxels, proprio: pair.proprio, lang, target })
+    }
+
+    /// `b` samples over `skills` (uniform skill, then episode, then pair).
+    pub fn draw(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        skills: &[&SkillData],
+        b: usize,
+        augment: bool,
+        enc: &TextEncoder,
+    ) -> Result<Vec<Sample>> {
+        (0..b)
+            .map(|_| {
+                let s = rng.random_range(0..skills.len());
+                self.sample(rng, skills[s], s, augment, enc)
+            })
+            .collect()
+    }
+}
+
+/// Stack samples into tensors.
+pub fn to_batch(samples: Vec<Sample>, grid: usize, lang_len: usize, dev: &Device) -> Result<Batch> {
+    let b = samples.len();
+    let n3 = grid * grid * grid;
+    let mut vox = Vec::with_capacity(b * CHANNELS * n3);
+    let mut prop = Vec::with_capacity(b * 4);
+    let mut lang = Vec::with_capacity(b * lang_len * crate::lang::DIM);
+    let (mut tv, mut tr, mut tg, mut tc) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for s in &samples {
+        vox.extend_from_slice(&s.voxels);
+        prop.extend_from_slice(&s.proprio);
+        if s.lang.mask.len() != lang_len {
+            bail!("language features of length {} for a model of lang_len {lang_len}", s.lang.mask.len());
+        }
+        lang.extend_from_slice(&s.lang.tokens);
+        let t = &s.target;
+        tv.push(((t.voxel[0] * grid + t.voxel[1]) * grid + t.voxel[2]) as u32);
+        tr.extend(t.rotation.iter().map(|&r| r as u32));
+        tg.push(t.gripper_open as u32);
+        tc.push(t.ignore_collisions as u32);
+    }
+    Ok(Batch {
+        voxels: Tensor::from_vec(vox, (b, CHANNELS, grid, grid, grid), dev)?,
+        proprio: Tensor::from_vec(prop, (b, 4), dev)?,
+        lang: Tensor::from_vec(lang, (b, lang_len, crate::lang::DIM), dev)?,
+        targets: QTargets {
+            voxel: Tensor::from_vec(tv, b, dev)?,
+            rotation: Tensor::from_vec(tr, (b, 3), dev)?,
+            gripper: Tensor::from_vec(tg, b, dev)?,
+            collision: Tensor::from_vec(tc, b, dev)?,
+        },
+        samples,
+    })
+}
