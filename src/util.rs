@@ -104,3 +104,10 @@ pub fn parallel_map<T: Send>(n: usize, threads: usize, f: &(dyn Fn(usize) -> T +
     });
     results.into_iter().filter_map(|m| m.into_inner().ok().flatten()).collect()
 }
+
+/// Set the compute threads of candle's matmuls (gemm via rayon) before the first tensor op.
+pub fn set_compute_threads(n: usize) {
+    let n = n.max(1);
+    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+}

@@ -3,6 +3,7 @@
 
 mod demos;
 mod render;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -19,6 +20,8 @@ pub enum Command {
     Render(render::RenderArgs),
     /// Run the scripted experts: record episodes, or `--check` their success per variation.
     Demos(demos::DemosArgs),
+    /// Train a setting's stages (e.g. `--setting kitchen-joint`), with checkpoints and --resume.
+    Train(train::TrainArgs),
 }
 
 /// Parse the process arguments, run, and return the exit code.
@@ -50,5 +53,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
     match cli.command {
         Command::Render(a) => render::run(a),
         Command::Demos(a) => demos::run(a),
+        Command::Train(a) => train::run(a),
     }
 }

@@ -12,8 +12,6 @@ pub struct ModelConfig {
     /// Voxels a side, and the patch side (tokens = (grid / patch)^3).
     pub grid: usize,
     pub patch: usize,
-    /// Channels after the 1x1x1 input layer (PerAct: 64).
-    pub voxel_features: usize,
     /// Width of an input token; half from the voxel patch, half from the proprio (PerAct: 128).
     pub token_dim: usize,
     pub latents: usize,
@@ -69,7 +67,6 @@ impl ModelConfig {
             return Err(src.invalid("token_dim", self.token_dim, "an even number (half voxels, half proprio)"));
         }
         for (k, v) in [
-            ("voxel_features", self.voxel_features),
             ("token_dim", self.token_dim),
             ("latents", self.latents),
             ("latent_dim", self.latent_dim),

@@ -4,4 +4,5 @@
 pub mod init;
 pub mod layers;
 pub mod perceiver;
+pub mod policy;
 pub mod sep;

@@ -3,13 +3,17 @@
 //! candle), language tokens projected and prepended, learned positions; latents with one
 //! cross-attention and `depth` self-attention blocks (pre-norm, GEGLU); a decoder
 //! cross-attention back to the tokens; translation Q = one logit per voxel (unpatchified to the
-//! full grid and fused with the input features); rotation (3 x 72), gripper (2) and collision (2)
-//! from pooled features. Loss: cross-entropy per head.
+//! full grid); rotation (3 x 72), gripper (2) and collision (2) from pooled features. Loss:
+//! cross-entropy per head.
 //!
-//! Simplifications for the CPU: the input and patch layers are linear (PerAct's Conv3d k1 and
-//! k5-s5 are exactly that on a voxel grid), the upsampling is a linear unpatchify instead of
-//! Conv3d + trilinear, and the pooled head uses max pools of the fused features and the latents
-//! instead of spatial soft-argmax features.
+//! Simplifications for the CPU, where every full-resolution layer costs more than the whole
+//! latent trunk (measured: per-voxel input, fusion and head layers at 32^3 made a step 10x
+//! slower): the patch embedding is one linear layer on the raw 10-channel voxels of a patch
+//! (PerAct: Conv3d k1 to 64 channels, then Conv3d k5 s5), the translation head is a linear map
+//! from each decoded token (with a skip from its patch token) to its `p^3` voxel logits
+//! (PerAct: Conv3d upsampling, trilinear, fusion with the full-resolution features, Conv3d k1),
+//! and the pooled head uses max pools over those token features and the latents instead of
+//! spatial soft-argmax features.
 //!
 //! With SEP (`PerceiverIO::new(.., sep = true, ..)`), the shared latents give way to `bank_slots`
 //! skill-specific latent arrays `sep.latents.{h}` and every attention block (encoder cross,
@@ -108,7 +112,7 @@ pub enum Group {
     /// The latent trunk: encoder cross-attention, self-attention blocks, decoder attention (their
     /// projections, feed-forwards and norms) and PerAct's shared latents.
     Trunk,
-    /// Input, patch, proprio and language layers, positions, unpatchify, fusion and the heads.
+    /// Patch, proprio and language layers, positions and the heads.
     Io,
     /// SEP slot `h`: its latents and its LoRA on every attention block.
     Slot(usize),
@@ -139,7 +143,6 @@ impl Group {
 #[derive(Debug, Clone)]
 pub struct PerceiverIO {
     cfg: ModelConfig,
-    input: Linear,
     patch: Linear,
     proprio: Linear,
     lang: Linear,
@@ -151,9 +154,8 @@ pub struct PerceiverIO {
     decoder_norm_q: LayerNorm,
     decoder_norm_ctx: LayerNorm,
     decoder: Attention,
-    unpatch: Linear,
-    fuse: Linear,
-    trans_head: Linear,
+    trans: Linear,
+    pooled_norm: LayerNorm,
     pooled_hidden: Linear,
     pooled_out: Linear,
 }
@@ -161,7 +163,7 @@ pub struct PerceiverIO {
 impl PerceiverIO {
     /// The model of `cfg`, with SEP's skill latents and LoRA when `sep`.
     pub fn new(cfg: &ModelConfig, sep: bool, vb: VarBuilder) -> Result<Self> {
-        let (f, td, p) = (cfg.voxel_features, cfg.token_dim, cfg.patch);
+        let (td, p) = (cfg.token_dim, cfg.patch);
         let seq = cfg.lang_len + cfg.tokens();
         let init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
         let (slots, rank) = (cfg.bank_slots, cfg.lora_rank);
@@ -199,8 +201,7 @@ impl PerceiverIO {
             Block::new(cfg.latent_dim, Some(td), cfg.cross_heads, cfg.dim_head, cfg.ff_mult, vb.pp("cross_attn"))?;
         Ok(PerceiverIO {
             cfg: cfg.clone(),
-            input: candle_nn::linear(CHANNELS, f, vb.pp("input"))?,
-            patch: candle_nn::linear(p * p * p * f, td / 2, vb.pp("patch"))?,
+            patch: candle_nn::linear(p * p * p * CHANNELS, td / 2, vb.pp("patch"))?,
             proprio: candle_nn::linear(4, td / 2, vb.pp("proprio"))?,
             lang: candle_nn::linear(cfg.lang_dim, td, vb.pp("lang"))?,
             pos: vb.get_with_hints((1, seq, td), "pos", init)?,
@@ -210,10 +211,9 @@ impl PerceiverIO {
             decoder_norm_q: LayerNorm::new(td, vb.pp("decoder.norm_q"))?,
             decoder_norm_ctx: LayerNorm::new(cfg.latent_dim, vb.pp("decoder.norm_ctx"))?,
             decoder,
-            unpatch: candle_nn::linear(td, p * p * p * f, vb.pp("unpatch"))?,
-            fuse: candle_nn::linear(2 * f, f, vb.pp("fuse"))?,
-            trans_head: candle_nn::linear(f, 1, vb.pp("trans_head"))?,
-            pooled_hidden: candle_nn::linear(f + cfg.latent_dim, 64, vb.pp("pooled.hidden"))?,
+            trans: candle_nn::linear(td + td / 2, p * p * p, vb.pp("trans"))?,
+            pooled_norm: LayerNorm::new(td + td / 2 + cfg.latent_dim, vb.pp("pooled.norm"))?,
+            pooled_hidden: candle_nn::linear(td + td / 2 + cfg.latent_dim, 64, vb.pp("pooled.hidden"))?,
             pooled_out: candle_nn::linear(64, 3 * ROTATION_BINS + 4, vb.pp("pooled.out"))?,
         })
     }
@@ -230,17 +230,16 @@ impl PerceiverIO {
     /// the samples' skill codes, required with SEP and ignored without.
     pub fn forward(&self, voxels: &Tensor, proprio: &Tensor, lang: &Tensor, codes: Option<&Codes>) -> Result<QOutput> {
         let c = &self.cfg;
-        let (n, p, f) = (c.grid, c.patch, c.voxel_features);
+        let (n, p) = (c.grid, c.patch);
+        let f = CHANNELS;
         let (b, ch, nx, ny, nz) = voxels.dims5()?;
         if ch != CHANNELS || nx != n || ny != n || nz != n {
             candle_core::bail!("voxels: got [{b}, {ch}, {nx}, {ny}, {nz}], want [b, {CHANNELS}, {n}, {n}, {n}]");
         }
         let q = n / p;
         let t = c.tokens();
-        // input layer per voxel: [b, n^3, f]
-        let d0 = lrelu(&self.input.forward(&voxels.permute((0, 2, 3, 4, 1))?.reshape((b, n * n * n, CHANNELS))?)?)?;
-        // patchify: [b, q, p, q, p, q, p, f] -> [b, q, q, q, p, p, p, f] -> [b, t, p^3 f]
-        let patches = d0.reshape(vec![b, q, p, q, p, q, p, f])?.permute(vec![0, 1, 3, 5, 2, 4, 6, 7])?.reshape((
+        // patchify the channel-first grid: [b, f, q, p, q, p, q, p] -> [b, q, q, q, p, p, p, f] -> [b, t, p^3 f]
+        let patches = voxels.reshape(vec![b, f, q, p, q, p, q, p])?.permute(vec![0, 2, 4, 6, 3, 5, 7, 1])?.reshape((
             b,
             t,
             p * p * p * f,
@@ -272,17 +271,17 @@ impl PerceiverIO {
             codes,
         )?;
         let dec = dec.narrow(1, c.lang_len, t)?;
-        // unpatchify to the grid and fuse with the input features
-        let up = self
-            .unpatch
-            .forward(&dec)?
-            .reshape(vec![b, q, q, q, p, p, p, f])?
-            .permute(vec![0, 1, 4, 2, 5, 3, 6, 7])?
-            .reshape((b, n * n * n, f))?;
-        let u = lrelu(&self.fuse.forward(&Tensor::cat(&[&d0, &up], D::Minus1)?)?)?;
-        let translation = self.trans_head.forward(&u)?.squeeze(D::Minus1)?;
-        // pooled features: max over voxels and over latents
-        let pooled = Tensor::cat(&[&u.max(1)?, &x.max(1)?], D::Minus1)?;
+        // translation: each token's p^3 voxel logits from its decoded features and its patch token,
+        // unpatchified to the grid: [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
+        let u = Tensor::cat(&[&dec, &vox_tokens], D::Minus1)?;
+        let translation = self
+            .trans
+            .forward(&u)?
+            .reshape(vec![b, q, q, q, p, p, p])?
+            .permute(vec![0, 1, 4, 2, 5, 3, 6])?
+            .reshape((b, n * n * n))?;
+        // pooled features: max over tokens and over latents
+        let pooled = self.pooled_norm.forward(&Tensor::cat(&[&u.max(1)?, &x.max(1)?], D::Minus1)?)?;
         let out = self.pooled_out.forward(&lrelu(&self.pooled_hidden.forward(&pooled)?)?)?;
         let r = 3 * ROTATION_BINS;
         Ok(QOutput {
@@ -297,7 +296,7 @@ impl PerceiverIO {
 /// PerAct's loss: cross-entropy of each head, summed, each averaged over the batch.
 pub fn q_loss(out: &QOutput, t: &QTargets) -> Result<Tensor> {
     let [a, b, c, d] = q_loss_parts(out, t)?;
-    ((a + b)? + (c + d)?)
+    (a + b)? + (c + d)?
 }
 
 /// The four terms of [`q_loss`]: translation, rotation (the three axes summed), gripper, collision.
@@ -359,22 +358,47 @@ mod tests {
     }
 
     #[test]
-    fn unpatchify_inverts_patchify() {
-        // the two permutations must be inverse: a grid of distinct values survives both
+    fn patchify_and_unpatchify_address_the_same_voxels() {
         let dev = Device::Cpu;
         let (b, q, p, f) = (1usize, 2usize, 3usize, 2usize);
         let n = q * p;
-        let x = Tensor::arange(0f32, (b * n * n * n * f) as f32, &dev).unwrap().reshape((b, n * n * n, f)).unwrap();
-        let patches = x.reshape(vec![b, q, p, q, p, q, p, f]).unwrap().permute(vec![0, 1, 3, 5, 2, 4, 6, 7]).unwrap();
-        let back = patches.permute(vec![0, 1, 4, 2, 5, 3, 6, 7]).unwrap().reshape((b, n * n * n, f)).unwrap();
-        let a: Vec<f32> = x.flatten_all().unwrap().to_vec1().unwrap();
-        let c: Vec<f32> = back.flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(a, c);
-        // and a patch holds a p^3 block: voxel (0,0,0) and (1,1,1) share patch 0
-        let flat = patches.reshape((b, q * q * q, p * p * p * f)).unwrap();
-        let first: Vec<f32> = flat.narrow(1, 0, 1).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let v111 = ((n + 1) * n + 1) * f; // voxel (1,1,1), feature 0
-        assert!(first.contains(&(v111 as f32)));
+        // channel-first grid whose value is (channel, flat voxel index) encoded as c * 1000 + i
+        let vals: Vec<f32> = (0..f).flat_map(|c| (0..n * n * n).map(move |i| (c * 1000 + i) as f32)).collect();
+        let x = Tensor::from_vec(vals, (b, f, n, n, n), &dev).unwrap();
+        let patches = x
+            .reshape(vec![b, f, q, p, q, p, q, p])
+            .unwrap()
+            .permute(vec![0, 2, 4, 6, 3, 5, 7, 1])
+            .unwrap()
+            .reshape((b, q * q * q, p * p * p * f))
+            .unwrap();
+        let got: Vec<Vec<f32>> = patches.squeeze(0).unwrap().to_vec2().unwrap();
+        // token (qx, qy, qz), entry ((px p + py) p + pz) f + c is voxel (qx p + px, ...) of channel c
+        let mut logits = vec![0f32; q * q * q * p * p * p];
+        for (tok, row) in got.iter().enumerate() {
+            let (qx, qy, qz) = (tok / (q * q), tok / q % q, tok % q);
+            for k in 0..p * p * p {
+                let (px, py, pz) = (k / (p * p), k / p % p, k % p);
+                let voxel = ((qx * p + px) * n + (qy * p + py)) * n + (qz * p + pz);
+                for c in 0..f {
+                    assert_eq!(row[k * f + c], (c * 1000 + voxel) as f32);
+                }
+                // a logit that names its voxel, laid out as the translation head emits it
+                logits[tok * p * p * p + k] = voxel as f32;
+            }
+        }
+        // unpatchify as `forward` does: the grid position of every logit must be its voxel
+        let grid = Tensor::from_vec(logits, (b, q * q * q, p * p * p), &dev)
+            .unwrap()
+            .reshape(vec![b, q, q, q, p, p, p])
+            .unwrap()
+            .permute(vec![0, 1, 4, 2, 5, 3, 6])
+            .unwrap()
+            .reshape((b, n * n * n))
+            .unwrap();
+        let g: Vec<f32> = grid.squeeze(0).unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = (0..n * n * n).map(|i| i as f32).collect();
+        assert_eq!(g, want);
     }
 
     #[test]
@@ -438,10 +462,6 @@ mod tests {
                 "decoder.norm_ctx.weight",
                 "decoder.norm_q.bias",
                 "decoder.norm_q.weight",
-                "fuse.bias",
-                "fuse.weight",
-                "input.bias",
-                "input.weight",
                 "lang.bias",
                 "lang.weight",
                 "latents",
@@ -449,6 +469,8 @@ mod tests {
                 "patch.weight",
                 "pooled.hidden.bias",
                 "pooled.hidden.weight",
+                "pooled.norm.bias",
+                "pooled.norm.weight",
                 "pooled.out.bias",
                 "pooled.out.weight",
                 "pos",
@@ -458,7 +480,7 @@ mod tests {
             .map(String::from),
         );
         want.extend(block("self_attn0", false));
-        want.extend(["trans_head.bias", "trans_head.weight", "unpatch.bias", "unpatch.weight"].map(String::from));
+        want.extend(["trans.bias", "trans.weight"].map(String::from));
         want.sort();
         assert_eq!(names, want);
     }
@@ -481,7 +503,7 @@ mod tests {
         assert_eq!(Group::of("sep.latents.2"), Group::Slot(2));
         assert_eq!(Group::of("self_attn0.ff.up.weight"), Group::Trunk);
         assert_eq!(Group::of("decoder.attn.to_q.weight"), Group::Trunk);
-        assert_eq!(Group::of("trans_head.bias"), Group::Io);
+        assert_eq!(Group::of("trans.bias"), Group::Io);
         let (v, p, l, t) = batch(&cfg, 2, &dev);
         assert!(m.forward(&v, &p, &l, None).is_err(), "SEP without codes must fail");
         // a batch of skill 0 and 2 gives no gradient to slots 1 and 3

@@ -4,3 +4,5 @@ pub mod lamb;
 
 pub use lamb::{Lamb, LambConfig};
 pub mod data;
+pub mod checkpoint;
+pub mod run;

@@ -1,0 +1,80 @@
+//! `nbagent train --setting NAME|PATH`: train a setting's stages (see `train::run`).
+
+use crate::config::Setting;
+use crate::train::run::{train, RunOptions};
+use anyhow::Result;
+use clap::Args;
+use std::path::PathBuf;
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// A built-in setting (kitchen-joint, living-joint) or a TOML file.
+    #[arg(long)]
+    pub setting: String,
+    /// Run directory (default runs/<setting>-<method>-seed<seed>).
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// Where `nbagent demos` wrote the episodes.
+    #[arg(long, default_value = "data")]
+    pub data: PathBuf,
+    /// Cache of the text encoder's wheel (default $NBAGENT_CACHE, else ~/.cache/nbagent).
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// Compute threads (candle's matmuls and data loading); same seed and threads, same bits.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Continue the run in --run from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Override every stage's iterations (quick runs; recorded in the run's setting.json).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Override the seed.
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Stop after this many iterations as if killed (to test --resume).
+    #[arg(long, hide = true)]
+    pub stop_after: Option<u64>,
+}
+
+pub fn run(a: TrainArgs) -> Result<i32> {
+    crate::util::set_compute_threads(a.threads);
+    let mut setting = Setting::load(&a.setting)?;
+    if let Some(n) = a.iterations {
+        if n == 0 {
+            anyhow::bail!("--iterations 0: give at least 1");
+        }
+        setting.stages.iter_mut().for_each(|s| s.iterations = n);
+    }
+    if let Some(s) = a.seed {
+        setting.seed = s;
+    }
+    let run_dir = a.run.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!("{}-{}-seed{}", setting.name, setting.method.name(), setting.seed))
+    });
+    let opts = RunOptions {
+        data: a.data.clone(),
+        run_dir: run_dir.clone(),
+        cache: crate::lang::cache_dir(a.cache_dir.as_deref()),
+        threads: a.threads,
+        resume: a.resume,
+        stop_after: a.stop_after,
+        progress: true,
+    };
+    let summary = train(&setting, &opts)?;
+    for s in &summary.stages {
+        println!(
+            "stage {}: {} skill(s), {} iterations in {:.1} s ({:.2} it/s), final loss {:.3}, {} of {} parameters trained",
+            s.stage + 1,
+            s.skills.len(),
+            s.iterations,
+            s.seconds,
+            s.iterations as f64 / s.seconds.max(1e-9),
+            s.final_loss,
+            s.trainable_params,
+            s.total_params
+        );
+    }
+    println!("{} {}", if summary.finished { "finished:" } else { "stopped:" }, run_dir.display());
+    Ok(0)
+}

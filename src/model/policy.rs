@@ -1,0 +1,147 @@
+//! The policy as training and evaluation hold it: config, variables, the PerceiverIO and (with
+//! SEP) the skill bank. Weights are saved and loaded by name; a file from another model size is
+//! refused naming the first variable that differs.
+
+use super::init::seeded_builder;
+use super::perceiver::{Group, PerceiverIO};
+use super::sep::SkillBank;
+use crate::config::ModelConfig;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarMap;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+pub struct Policy {
+    pub cfg: ModelConfig,
+    pub map: VarMap,
+    pub model: PerceiverIO,
+    /// Present exactly when the model has SEP.
+    pub bank: Option<SkillBank>,
+}
+
+/// SEP's cosine threshold (paper: delta = 0.8).
+pub const DELTA: f32 = 0.8;
+
+impl Policy {
+    pub fn new(cfg: &ModelConfig, sep: bool, seed: u64) -> candle_core::Result<Policy> {
+        let map = VarMap::new();
+        let dev = Device::Cpu;
+        let model = PerceiverIO::new(cfg, sep, seeded_builder(&map, seed, DType::F32, &dev))?;
+        let bank = sep.then(|| SkillBank::new(cfg.bank_slots, cfg.lang_dim, DELTA));
+        Ok(Policy { cfg: cfg.clone(), map, model, bank })
+    }
+
+    /// Variables sorted by name.
+    pub fn vars(&self) -> Vec<(String, candle_core::Var)> {
+        let mut v: Vec<_> = self.map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    }
+
+    /// Scalars per parameter group (slots reported one by one).
+    pub fn group_sizes(&self) -> BTreeMap<String, usize> {
+        let mut out = BTreeMap::new();
+        for (name, v) in self.vars() {
+            let key = match Group::of(&name) {
+                Group::Trunk => "trunk".to_string(),
+                Group::Io => "io".to_string(),
+                Group::Slot(h) => format!("slot{h:02}"),
+            };
+            *out.entry(key).or_insert(0) += v.as_tensor().elem_count();
+        }
+        out
+    }
+
+    pub fn total_params(&self) -> usize {
+        self.vars().iter().map(|(_, v)| v.as_tensor().elem_count()).sum()
+    }
+
+    /// A frozen copy (the teacher of the next stage): same config, detached copies of every weight.
+    pub fn snapshot(&self) -> candle_core::Result<Policy> {
+        let copy = Policy::new(&self.cfg, self.bank.is_some(), 0)?;
+        let src = self.map.data().lock().unwrap();
+        for (name, var) in copy.map.data().lock().unwrap().iter() {
+            var.set(&src[name].as_tensor().copy()?.detach())?;
+        }
+        drop(src);
+        Ok(Policy { bank: self.bank.clone(), ..copy })
+    }
+
+    /// Every weight as a safetensors map (names sorted by the writer).
+    pub fn tensors(&self) -> BTreeMap<String, Tensor> {
+        self.vars().into_iter().map(|(k, v)| (k, v.as_tensor().clone())).collect()
+    }
+
+    /// Fill the weights from `tensors`: every variable must be there with its shape, and nothing
+    /// else may be. Nothing is written unless all of them match.
+    pub fn load_tensors(&self, tensors: &BTreeMap<String, Tensor>, origin: &Path) -> anyhow::Result<()> {
+        let vars = self.vars();
+        for (name, var) in &vars {
+            match tensors.get(name) {
+                None => anyhow::bail!(
+                    "{}: no weight {name}: the checkpoint is of another model (size or SEP) than this run's",
+                    origin.display()
+                ),
+                Some(t) if t.shape() != var.as_tensor().shape() => anyhow::bail!(
+                    "{}: weight {name} has shape {:?}, this run's model has {:?}: the checkpoint is of another model size",
+                    origin.display(),
+                    t.dims(),
+                    var.as_tensor().dims()
+                ),
+                _ => {}
+            }
+        }
+        if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
+            anyhow::bail!("{}: weight {extra} is not in this run's model: the checkpoint is of another model", origin.display());
+        }
+        for (name, var) in &vars {
+            var.set(&tensors[name].to_dtype(DType::F32)?)?;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeded_policies_are_identical_and_snapshots_are_detached() {
+        let cfg = ModelConfig::tiny();
+        let a = Policy::new(&cfg, true, 7).unwrap();
+        let b = Policy::new(&cfg, true, 7).unwrap();
+        for ((n1, v1), (n2, v2)) in a.vars().iter().zip(b.vars()) {
+            assert_eq!(n1, &n2);
+            let x: Vec<f32> = v1.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let y: Vec<f32> = v2.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(x, y, "{n1}");
+        }
+        let snap = a.snapshot().unwrap();
+        let before: Vec<f32> = snap.tensors()["trans.weight"].flatten_all().unwrap().to_vec1().unwrap();
+        let w = &a.vars().into_iter().find(|(n, _)| n == "trans.weight").unwrap().1;
+        w.set(&w.as_tensor().affine(2.0, 1.0).unwrap()).unwrap();
+        let after: Vec<f32> = snap.tensors()["trans.weight"].flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(before, after, "the snapshot followed the live weights");
+    }
+
+    #[test]
+    fn weights_of_another_size_are_refused_before_anything_is_written() {
+        let tiny = ModelConfig::tiny();
+        let a = Policy::new(&tiny, false, 1).unwrap();
+        let mut other = tiny.clone();
+        other.latent_dim = 24;
+        let b = Policy::new(&other, false, 2).unwrap();
+        let before = a.tensors();
+        let err = a.load_tensors(&b.tensors(), Path::new("ck/model.safetensors")).unwrap_err().to_string();
+        assert!(err.contains("ck/model.safetensors") && err.contains("another model size"), "{err}");
+        let now = a.tensors();
+        for (k, t) in &before {
+            let x: Vec<f32> = t.flatten_all().unwrap().to_vec1().unwrap();
+            let y: Vec<f32> = now[k].flatten_all().unwrap().to_vec1().unwrap();
+            assert_eq!(x, y);
+        }
+        let sep = Policy::new(&tiny, true, 1).unwrap();
+        let err = a.load_tensors(&sep.tensors(), Path::new("x")).unwrap_err().to_string();
+        assert!(err.contains("another model"), "{err}");
+    }
+}

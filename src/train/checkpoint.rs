@@ -1,0 +1,167 @@
+//! Checkpoints: a directory `checkpoints/stage{m}-iter{i:07}/` holding `model.safetensors`
+//! (every weight), `optimizer.safetensors` (LAMB's moments, `m/<name>` and `v/<name>`) and
+//! `state.json` (format, model config, stage, iteration, optimiser steps, skill bank, anything the
+//! loop needs to continue). It is written under a temporary name and renamed, then
+//! `checkpoints/LATEST` is replaced atomically: a run killed at any moment leaves the previous
+//! checkpoint whole.
+
+use crate::config::ModelConfig;
+use crate::model::policy::Policy;
+use crate::model::sep::SkillBank;
+use crate::train::lamb::{Lamb, LambConfig};
+use anyhow::{bail, Context, Result};
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+pub const FORMAT: &str = "nbagent-checkpoint-1";
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct State {
+    pub format: String,
+    pub setting: String,
+    pub method: String,
+    pub model: ModelConfig,
+    pub sep: bool,
+    /// Stage index (0-based) and iterations done in it.
+    pub stage: usize,
+    pub iteration: u64,
+    /// The stage is finished (trained, and what follows training, e.g. the memory update, done).
+    pub stage_done: bool,
+    pub optimizer_steps: u64,
+    pub lamb: LambConfig,
+    pub bank: Option<SkillBank>,
+    /// Seconds of training so far (all stages).
+    pub train_seconds: f64,
+    /// Free-form state of the loop (memory, strategy, stage timings), kept as JSON.
+    #[serde(default)]
+    pub extra: serde_json::Value,
+}
+
+pub fn dir_name(stage: usize, iteration: u64) -> String {
+    format!("stage{stage}-iter{iteration:07}")
+}
+
+fn safetensors_bytes(map: &BTreeMap<String, Tensor>) -> Result<Vec<u8>> {
+    let data: Vec<(String, Tensor)> = map.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+    let mut views = Vec::with_capacity(data.len());
+    let mut owned: Vec<(String, Vec<u8>, Vec<usize>)> = Vec::with_capacity(data.len());
+    for (k, t) in &data {
+        let v: Vec<f32> = t.flatten_all()?.to_vec1()?;
+        let bytes: Vec<u8> = v.iter().flat_map(|x| x.to_le_bytes()).collect();
+        owned.push((k.clone(), bytes, t.dims().to_vec()));
+    }
+    for (k, bytes, shape) in &owned {
+        views.push((k.clone(), safetensors::tensor::TensorView::new(safetensors::Dtype::F32, shape.clone(), bytes)?));
+    }
+    Ok(safetensors::serialize(views, None)?)
+}
+
+fn read_safetensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
+    let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file ({e}); the checkpoint is corrupt", path.display()))?;
+    let mut out = BTreeMap::new();
+    for (name, view) in st.tensors() {
+        if view.dtype() != safetensors::Dtype::F32 {
+            bail!("{}: tensor {name} is {:?}, expected F32", path.display(), view.dtype());
+        }
+        let vals: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        out.insert(name, Tensor::from_vec(vals, view.shape(), &Device::Cpu)?);
+    }
+    Ok(out)
+}
+
+/// Write a checkpoint of `policy`, `opt` and `state` under `root/checkpoints/` and point LATEST at it.
+pub fn save(root: &Path, policy: &Policy, opt: &Lamb, state: &State) -> Result<PathBuf> {
+    let ck = root.join("checkpoints");
+    std::fs::create_dir_all(&ck).with_context(|| format!("cannot create {}", ck.display()))?;
+    let name = dir_name(state.stage, state.iteration);
+    let fin = ck.join(&name);
+    let tmp = ck.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    std::fs::write(tmp.join("model.safetensors"), safetensors_bytes(&policy.tensors())?)?;
+    let mut moments = BTreeMap::new();
+    for (n, _, m, v) in &opt.params {
+        moments.insert(format!("m/{n}"), m.clone());
+        moments.insert(format!("v/{n}"), v.clone());
+    }
+    std::fs::write(tmp.join("optimizer.safetensors"), safetensors_bytes(&moments)?)?;
+    std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
+    if fin.exists() {
+        std::fs::remove_dir_all(&fin)?;
+    }
+    std::fs::rename(&tmp, &fin)?;
+    crate::util::write_atomic(&ck.join("LATEST"), name.as_bytes())?;
+    Ok(fin)
+}
+
+/// The checkpoint LATEST names, if any.
+pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
+    let p = root.join("checkpoints").join("LATEST");
+    if !p.exists() {
+        return Ok(None);
+    }
+    let name = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let dir = root.join("checkpoints").join(name.trim());
+    if !dir.join("state.json").is_file() {
+        bail!("{} names {}, which is not a checkpoint", p.display(), dir.display());
+    }
+    Ok(Some(dir))
+}
+
+pub fn read_state(dir: &Path) -> Result<State> {
+    let p = dir.join("state.json");
+    let bytes = std::fs::read(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let st: State = serde_json::from_slice(&bytes).with_context(|| format!("{}: not a checkpoint state", p.display()))?;
+    if st.format != FORMAT {
+        bail!("{}: format {:?}, this build reads {FORMAT:?}", p.display(), st.format);
+    }
+    Ok(st)
+}
+
+/// Load weights (and the bank) of checkpoint `dir` into `policy`; refuse another model size.
+pub fn load_policy(dir: &Path, policy: &mut Policy) -> Result<State> {
+    let st = read_state(dir)?;
+    if st.model != policy.cfg || st.sep != policy.bank.is_some() {
+        bail!(
+            "{}: the checkpoint is of another model (grid {}, latents {}x{}, depth {}, SEP {}) than this run's \
+             (grid {}, latents {}x{}, depth {}, SEP {})",
+            dir.display(),
+            st.model.grid,
+            st.model.latents,
+            st.model.latent_dim,
+            st.model.depth,
+            st.sep,
+            policy.cfg.grid,
+            policy.cfg.latents,
+            policy.cfg.latent_dim,
+            policy.cfg.depth,
+            policy.bank.is_some()
+        );
+    }
+    let path = dir.join("model.safetensors");
+    policy.load_tensors(&read_safetensors(&path)?, &path)?;
+    policy.bank = st.bank.clone();
+    Ok(st)
+}
+
+/// Restore LAMB's moments (for the variables the optimiser holds) and step count.
+pub fn load_optimizer(dir: &Path, opt: &mut Lamb, st: &State) -> Result<()> {
+    let path = dir.join("optimizer.safetensors");
+    let t = read_safetensors(&path)?;
+    for (n, var, m, v) in opt.params.iter_mut() {
+        let (Some(mm), Some(vv)) = (t.get(&format!("m/{n}")), t.get(&format!("v/{n}"))) else {
+            bail!("{}: no moments for {n}", path.display());
+        };
+        if mm.shape() != var.as_tensor().shape() {
+            bail!("{}: moments of {n} have another shape", path.display());
+        }
+        *m = mm.clone();
+        *v = vv.clone();
+    }
+    opt.steps = st.optimizer_steps;
+    Ok(())
+}
