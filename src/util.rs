@@ -105,9 +105,11 @@ pub fn parallel_map<T: Send>(n: usize, threads: usize, f: &(dyn Fn(usize) -> T +
     results.into_iter().filter_map(|m| m.into_inner().ok().flatten()).collect()
 }
 
-/// Set the compute threads of candle's matmuls (gemm via rayon) before the first tensor op.
-pub fn set_compute_threads(n: usize) {
-    let n = n.max(1);
-    std::env::set_var("RAYON_NUM_THREADS", n.to_string());
-    let _ = rayon::ThreadPoolBuilder::new().num_threads(n).build_global();
+/// Make candle's own ops single-threaded (call before the first tensor op). Parallelism comes
+/// from our workers instead: training splits a batch over `--threads` workers (data parallel) and
+/// evaluation runs episodes side by side. Measured on this machine: gemm's own 2-thread mode
+/// made this model's step no faster, two single-threaded workers made it 1.7x faster.
+pub fn set_compute_threads(_workers: usize) {
+    std::env::set_var("RAYON_NUM_THREADS", "1");
+    let _ = rayon::ThreadPoolBuilder::new().num_threads(1).build_global();
 }

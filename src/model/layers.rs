@@ -2,12 +2,52 @@
 //!
 //! candle's fused `LayerNorm`/`layer_norm`/`rms_norm` and `softmax_last_dim` return no gradient
 //! (stack-notes: they use `apply_op*_no_bwd`, and `backward()` raises nothing), so the norm here
-//! is written from `mean`/`sqr`/`sqrt`, and attention uses `ops::softmax` (checked correct). A
+//! and attention's softmax are our fused kernels with their own backward (`fused.rs`), and a
 //! finite-difference test in f64 covers every layer.
 
 use super::sep::{AttnLora, Codes, Lora};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+/// A linear layer (`weight [out, in]`, optional `bias [out]`, candle's initialisation and names):
+/// leading dims are flattened into one matmul, and the bias is added by the fused op.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+}
+
+pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear(inp, out, vb)?;
+    Ok(Linear { weight: l.weight().clone(), bias: l.bias().cloned() })
+}
+
+pub fn linear_no_bias(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
+    let l = candle_nn::linear_no_bias(inp, out, vb)?;
+    Ok(Linear { weight: l.weight().clone(), bias: None })
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims().to_vec();
+        let k = *dims.last().ok_or_else(|| candle_core::Error::Msg("linear of a scalar".into()))?;
+        let rows = x.elem_count() / k.max(1);
+        let y = x.contiguous()?.reshape((rows, k))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => super::fused::add_bias(&y, b)?,
+            None => y,
+        };
+        let mut out = dims;
+        *out.last_mut().expect("rank >= 1") = self.weight.dim(0)?;
+        y.reshape(out)
+    }
+}
 
 /// LayerNorm over the last dimension: `(x - mean) / sqrt(var + eps) * weight + bias`.
 #[derive(Debug, Clone)]
@@ -27,6 +67,13 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        super::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+impl LayerNorm {
+    /// The same norm from candle's basic ops (the reference the fused kernel is tested against).
+    pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
         let mean = x.mean_keepdim(D::Minus1)?;
         let centred = x.broadcast_sub(&mean)?;
         let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
@@ -37,10 +84,7 @@ impl Module for LayerNorm {
 
 /// `Linear(dim -> 2 * hidden)`, then `a * gelu(g)` on the two halves (PerceiverIO's GEGLU).
 pub fn geglu(x: &Tensor) -> Result<Tensor> {
-    let n = x.dim(D::Minus1)?;
-    let a = x.narrow(D::Minus1, 0, n / 2)?;
-    let g = x.narrow(D::Minus1, n / 2, n / 2)?;
-    a.mul(&g.gelu_erf()?)
+    super::fused::geglu(x)
 }
 
 /// The feed-forward block: Linear -> GEGLU -> Linear.
@@ -53,8 +97,8 @@ pub struct FeedForward {
 impl FeedForward {
     pub fn new(dim: usize, mult: usize, vb: VarBuilder) -> Result<Self> {
         Ok(FeedForward {
-            up: candle_nn::linear(dim, dim * mult * 2, vb.pp("up"))?,
-            down: candle_nn::linear(dim * mult, dim, vb.pp("down"))?,
+            up: linear(dim, dim * mult * 2, vb.pp("up"))?,
+            down: linear(dim * mult, dim, vb.pp("down"))?,
         })
     }
 }
@@ -88,10 +132,10 @@ impl Attention {
     ) -> Result<Self> {
         let inner = heads * dim_head;
         Ok(Attention {
-            to_q: candle_nn::linear_no_bias(q_dim, inner, vb.pp("to_q"))?,
-            to_k: candle_nn::linear_no_bias(c_dim, inner, vb.pp("to_k"))?,
-            to_v: candle_nn::linear_no_bias(c_dim, inner, vb.pp("to_v"))?,
-            to_out: candle_nn::linear(inner, out_dim, vb.pp("to_out"))?,
+            to_q: linear_no_bias(q_dim, inner, vb.pp("to_q"))?,
+            to_k: linear_no_bias(c_dim, inner, vb.pp("to_k"))?,
+            to_v: linear_no_bias(c_dim, inner, vb.pp("to_v"))?,
+            to_out: linear(inner, out_dim, vb.pp("to_out"))?,
             heads,
             dim_head,
             lora: None,
@@ -143,7 +187,7 @@ impl Attention {
         let v = split(proj(&self.to_v, context, |l| &l.v)?, m)?;
         let scale = (d as f64).powf(-0.5);
         let att = (q.matmul(&k.t()?)? * scale)?;
-        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let att = super::fused::softmax_last(&att)?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, h * d))?;
         proj(&self.to_out, &out, |l| &l.o)
     }
@@ -213,6 +257,23 @@ mod tests {
                 Ok(Box::new(move |x: &Tensor| ln.forward(&(x * 1.5)?)))
             },
             &[2, 3, 6],
+        );
+    }
+
+    #[test]
+    fn fused_softmax_and_geglu_gradients_are_right() {
+        grad_check(&|_vb| Ok(Box::new(|x: &Tensor| crate::model::fused::softmax_last(&(x * 3.0)?))), &[2, 3, 5]);
+        grad_check(&|_vb| Ok(Box::new(|x: &Tensor| crate::model::fused::geglu(&(x * 2.0)?))), &[2, 3, 8]);
+    }
+
+    #[test]
+    fn linear_with_fused_bias_gradients_are_right() {
+        grad_check(
+            &|vb| {
+                let l = linear(4, 3, vb)?;
+                Ok(Box::new(move |x: &Tensor| l.forward(x)))
+            },
+            &[2, 5, 4],
         );
     }
 

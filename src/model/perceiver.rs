@@ -27,7 +27,8 @@ use super::sep::Codes;
 use crate::config::ModelConfig;
 use crate::voxel::{CHANNELS, ROTATION_BINS};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use super::layers::{linear, Linear};
+use candle_nn::VarBuilder;
 
 const LRELU: f64 = 0.02;
 
@@ -201,9 +202,9 @@ impl PerceiverIO {
             Block::new(cfg.latent_dim, Some(td), cfg.cross_heads, cfg.dim_head, cfg.ff_mult, vb.pp("cross_attn"))?;
         Ok(PerceiverIO {
             cfg: cfg.clone(),
-            patch: candle_nn::linear(p * p * p * CHANNELS, td / 2, vb.pp("patch"))?,
-            proprio: candle_nn::linear(4, td / 2, vb.pp("proprio"))?,
-            lang: candle_nn::linear(cfg.lang_dim, td, vb.pp("lang"))?,
+            patch: linear(p * p * p * CHANNELS, td / 2, vb.pp("patch"))?,
+            proprio: linear(4, td / 2, vb.pp("proprio"))?,
+            lang: linear(cfg.lang_dim, td, vb.pp("lang"))?,
             pos: vb.get_with_hints((1, seq, td), "pos", init)?,
             latents,
             cross: lora(cross, "cross_attn")?,
@@ -211,10 +212,10 @@ impl PerceiverIO {
             decoder_norm_q: LayerNorm::new(td, vb.pp("decoder.norm_q"))?,
             decoder_norm_ctx: LayerNorm::new(cfg.latent_dim, vb.pp("decoder.norm_ctx"))?,
             decoder,
-            trans: candle_nn::linear(td + td / 2, p * p * p, vb.pp("trans"))?,
+            trans: linear(td + td / 2, p * p * p, vb.pp("trans"))?,
             pooled_norm: LayerNorm::new(td + td / 2 + cfg.latent_dim, vb.pp("pooled.norm"))?,
-            pooled_hidden: candle_nn::linear(td + td / 2 + cfg.latent_dim, 64, vb.pp("pooled.hidden"))?,
-            pooled_out: candle_nn::linear(64, 3 * ROTATION_BINS + 4, vb.pp("pooled.out"))?,
+            pooled_hidden: linear(td + td / 2 + cfg.latent_dim, 64, vb.pp("pooled.hidden"))?,
+            pooled_out: linear(64, 3 * ROTATION_BINS + 4, vb.pp("pooled.out"))?,
         })
     }
 

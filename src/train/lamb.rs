@@ -54,13 +54,16 @@ impl Lamb {
         self.step(&grads, self.cfg.lr, 0.0).map(|_| ())
     }
 
-    /// Global L2 norm of the trainable variables' gradients.
-    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+    /// The gradients of the trainable variables, in `params` order.
+    pub fn collect(&self, grads: &GradStore) -> Vec<Option<Tensor>> {
+        self.params.iter().map(|(_, var, _, _)| grads.get(var.as_tensor()).cloned()).collect()
+    }
+
+    /// Global L2 norm of gradients in `params` order.
+    pub fn grad_norm(grads: &[Option<Tensor>]) -> Result<f64> {
         let mut sq = 0f64;
-        for (_, var, _, _) in &self.params {
-            if let Some(g) = grads.get(var.as_tensor()) {
-                sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
-            }
+        for g in grads.iter().flatten() {
+            sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         }
         Ok(sq.sqrt())
     }
@@ -68,11 +71,20 @@ impl Lamb {
     /// One step at learning rate `lr`; when `clip > 0` the gradients are scaled so that their
     /// global norm is at most `clip` (torch's `clip_grad_norm_`). Returns the norm before clipping.
     pub fn step(&mut self, grads: &GradStore, lr: f64, clip: f64) -> Result<f64> {
-        let norm = self.grad_norm(grads)?;
+        let g = self.collect(grads);
+        self.step_with(&g, lr, clip)
+    }
+
+    /// As [`Lamb::step`], with the gradients given in `params` order (`None`: no gradient).
+    pub fn step_with(&mut self, grads: &[Option<Tensor>], lr: f64, clip: f64) -> Result<f64> {
+        if grads.len() != self.params.len() {
+            candle_core::bail!("{} gradients for {} parameters", grads.len(), self.params.len());
+        }
+        let norm = Self::grad_norm(grads)?;
         let scale = if clip > 0.0 && norm > clip { clip / (norm + 1e-6) } else { 1.0 };
         let c = self.cfg;
-        for (_, var, m, v) in self.params.iter_mut() {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+        for ((_, var, m, v), g) in self.params.iter_mut().zip(grads) {
+            let Some(g) = g else { continue };
             let g = if scale != 1.0 { (g * scale)? } else { g.clone() };
             let g = &g;
             *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?;

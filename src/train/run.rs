@@ -69,6 +69,76 @@ struct LogLine {
     it_s: f64,
 }
 
+/// Forward and backward of one batch split over `workers` threads (data parallel, each on
+/// single-threaded candle ops). Each part's loss is weighted by its share of the batch, so the
+/// summed gradients are those of the whole batch's mean loss. Parts are summed in a fixed order:
+/// the same thread count gives the same bits. Returns the gradients in `opt.params` order and the
+/// batch's four loss terms.
+pub fn batch_grads(
+    policy: &Policy,
+    opt: &Lamb,
+    samples: Vec<super::data::Sample>,
+    codes: Option<&[usize]>,
+    workers: usize,
+) -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 4])> {
+    let cfg = &policy.cfg;
+    let b = samples.len();
+    let w = workers.clamp(1, b.max(1));
+    let dev = Device::Cpu;
+    // contiguous chunks, sizes differing by at most one
+    let mut chunks: Vec<(Vec<super::data::Sample>, Option<Vec<usize>>)> = Vec::with_capacity(w);
+    let mut it = samples.into_iter();
+    let mut start = 0;
+    for k in 0..w {
+        let n = b / w + usize::from(k < b % w);
+        let part: Vec<_> = it.by_ref().take(n).collect();
+        chunks.push((part, codes.map(|c| c[start..start + n].to_vec())));
+        start += n;
+    }
+    let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 4])> {
+        let share = part.len() as f64 / b as f64;
+        let batch = to_batch(part, cfg.grid, cfg.lang_len, &dev)?;
+        let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
+        let out = policy.model.forward(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref())?;
+        let parts = q_loss_parts(&out, &batch.targets)?;
+        let loss = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
+        let grads = opt.collect(&loss.backward()?);
+        let mut p = [0f64; 4];
+        for (v, t) in p.iter_mut().zip(&parts) {
+            *v = t.to_scalar::<f32>()? as f64 * share;
+        }
+        Ok((grads, p))
+    };
+    let results: Vec<Result<_>> = if w == 1 {
+        chunks.into_iter().map(work).collect()
+    } else {
+        std::thread::scope(|s| {
+            let hs: Vec<_> = chunks.into_iter().map(|c| s.spawn(|| work(c))).collect();
+            hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked")))).collect()
+        })
+    };
+    let mut total: Option<(Vec<Option<candle_core::Tensor>>, [f64; 4])> = None;
+    for r in results {
+        let (g, p) = r?;
+        total = Some(match total {
+            None => (g, p),
+            Some((mut acc, mut ap)) => {
+                for (a, x) in acc.iter_mut().zip(g) {
+                    *a = match (a.take(), x) {
+                        (Some(a), Some(x)) => Some((a + x)?),
+                        (a, x) => a.or(x),
+                    };
+                }
+                for (a, x) in ap.iter_mut().zip(p) {
+                    *a += x;
+                }
+                (acc, ap)
+            }
+        });
+    }
+    total.ok_or_else(|| anyhow::anyhow!("an empty batch"))
+}
+
 /// Learning rate at iteration `it` of a stage of `total`.
 pub fn lr_at(base: f64, schedule: Schedule, warmup: u64, it: u64, total: u64) -> f64 {
     let warm = if warmup > 0 && it < warmup { (it + 1) as f64 / warmup as f64 } else { 1.0 };
@@ -208,7 +278,6 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         truncate_log(&log_path, 0, 0)?;
     }
 
-    let dev = Device::Cpu;
     let mut cache: BTreeMap<String, SkillData> = BTreeMap::new();
     let mut batcher = Batcher::new(cfg.grid)?;
     let mut done_this_process = 0u64;
@@ -272,27 +341,20 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             let it = state.iteration;
             let mut rng = crate::util::rng_for(setting.seed, &format!("batch/{m}/{it}"));
             let samples = batcher.draw(&mut rng, &data, t.batch, t.augment, &enc)?;
-            let codes = match policy.bank.as_mut() {
+            let codes: Option<Vec<usize>> = match policy.bank.as_mut() {
                 None => None,
-                Some(bank) => {
-                    let c: Vec<usize> = match setting.routing {
-                        Routing::Bank => samples.iter().map(|s| bank.learn(&s.lang.sentence, m).code).collect(),
-                        Routing::Oracle => {
-                            let offset: usize = setting.stages[..m].iter().map(|s| s.skills.len()).sum();
-                            samples.iter().map(|s| offset + s.skill).collect()
-                        }
-                    };
-                    Some(Codes::new(&c, &dev)?)
-                }
+                Some(bank) => Some(match setting.routing {
+                    Routing::Bank => samples.iter().map(|s| bank.learn(&s.lang.sentence, m).code).collect(),
+                    Routing::Oracle => {
+                        let offset: usize = setting.stages[..m].iter().map(|s| s.skills.len()).sum();
+                        samples.iter().map(|s| offset + s.skill).collect()
+                    }
+                }),
             };
-            let batch = to_batch(samples, cfg.grid, cfg.lang_len, &dev)?;
-            let out = policy.model.forward(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref())?;
-            let parts = q_loss_parts(&out, &batch.targets)?;
-            let loss = ((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)?;
-            let grads = loss.backward()?;
+            let (grads, p) = batch_grads(&policy, &opt, samples, codes.as_deref(), opts.threads)?;
             let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
-            let grad_norm = opt.step(&grads, lr, t.clip_norm)?;
-            let loss_v = loss.to_scalar::<f32>()? as f64;
+            let grad_norm = opt.step_with(&grads, lr, t.clip_norm)?;
+            let loss_v = p.iter().sum::<f64>();
             if !loss_v.is_finite() {
                 bail!("stage {m} iteration {it}: the loss is {loss_v}");
             }
@@ -302,8 +364,6 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             window_iters += 1;
             if state.iteration % t.log_every == 0 || state.iteration == st.iterations {
                 let it_s = window_iters as f64 / window.elapsed().as_secs_f64().max(1e-9);
-                let p: Vec<f64> =
-                    parts.iter().map(|x| x.to_scalar::<f32>().map(|v| v as f64)).collect::<candle_core::Result<_>>()?;
                 let line = LogLine {
                     stage: m,
                     iter: state.iteration,

@@ -1,0 +1,548 @@
+//! Fused CPU kernels with their own backward: softmax over the last dimension, LayerNorm and
+//! GEGLU. candle builds these from chains of elementwise ops (a LayerNorm is ~9 ops forward and
+//! ~20 backward, each a pass over memory and an allocation), which made them most of a training
+//! step; candle's own fused softmax and LayerNorm have no backward at all (stack-notes). Each
+//! kernel works row by row, rows split over rayon's threads: a row's arithmetic does not depend
+//! on the thread count, so the bits do not either. Gradients are checked against finite
+//! differences in `layers.rs`.
+
+use candle_core::{backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// Rows at or above this many elements in all are split across threads.
+const PAR_MIN: usize = 1 << 15;
+
+pub trait Real: num_traits::Float + candle_core::WithDType + Send + Sync {
+    fn erf(self) -> Self;
+    /// `e^x`; for f32 a branch-free polynomial that the compiler vectorises (see [`exp_f32`]).
+    fn fexp(self) -> Self;
+}
+
+/// `e^x` in f32 without libm: `2^n * p(r)` with `r = x - n ln 2` in [-ln2/2, ln2/2] and `p` the
+/// degree-6 Taylor polynomial (relative error < 2e-7, about one ulp). Rounding by the 1.5 * 2^23
+/// trick and no branches, so loops over it vectorise; libm's expf was half of softmax's time.
+#[inline(always)]
+pub fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    const MAGIC: f32 = 12_582_912.0;
+    let x = x.max(-87.0).min(88.0);
+    let t = x * LOG2E + MAGIC;
+    let n = t - MAGIC;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    // n as an integer from t's bit pattern (an `as i32` cast would not vectorise)
+    let ni = t.to_bits().wrapping_sub(MAGIC.to_bits());
+    let p = 1.0
+        + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    p * f32::from_bits(ni.wrapping_add(127) << 23)
+}
+impl Real for f32 {
+    /// Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7, at f32's own resolution near 1), evaluated in
+    /// f64: one exp and a polynomial, several times faster than libm's erff, which dominated the
+    /// feed-forward blocks. f64 keeps libm's erf (the gradient checks run in f64).
+    #[inline(always)]
+    fn erf(self) -> f32 {
+        let x = self;
+        let t = 1.0 / (1.0 + 0.327_591_1 * x.abs());
+        let poly = t * (0.254_829_6 + t * (-0.284_496_74 + t * (1.421_413_8 + t * (-1.453_152 + t * 1.061_405_4))));
+        let y = 1.0 - poly * exp_f32(-x * x);
+        y.copysign(x)
+    }
+    #[inline(always)]
+    fn fexp(self) -> f32 {
+        exp_f32(self)
+    }
+}
+impl Real for f64 {
+    fn erf(self) -> f64 {
+        libm::erf(self)
+    }
+    fn fexp(self) -> f64 {
+        self.exp()
+    }
+}
+
+/// Sum of `f(i)` for `i` in `0..n` in 8 interleaved partial sums (a fixed order, so the bits are
+/// fixed too): a plain `+=` chain is one long dependency that neither vectorises nor pipelines.
+#[inline(always)]
+fn sum8<T: Real>(n: usize, f: impl Fn(usize) -> T) -> T {
+    let mut acc = [T::zero(); 8];
+    let full = n / 8 * 8;
+    let mut i = 0;
+    while i < full {
+        for (l, a) in acc.iter_mut().enumerate() {
+            *a = *a + f(i + l);
+        }
+        i += 8;
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for j in full..n {
+        s = s + f(j);
+    }
+    s
+}
+
+/// Max of a slice in 8 lanes.
+#[inline(always)]
+fn max8<T: Real>(v: &[T]) -> T {
+    let mut acc = [T::neg_infinity(); 8];
+    let chunks = v.chunks_exact(8);
+    let rem = chunks.remainder();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] = if c[l] > acc[l] { c[l] } else { acc[l] };
+        }
+    }
+    let mut m = T::neg_infinity();
+    for &a in acc.iter().chain(rem) {
+        m = if a > m { a } else { m };
+    }
+    m
+}
+
+fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+    let (a, b) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op on a non-contiguous tensor".into()))?;
+    Ok(&s.as_slice::<T>()?[a..b])
+}
+
+/// Rows per parallel task.
+const ROWS_PER_TASK: usize = 64;
+
+#[inline(always)]
+fn each_row<T: Real>(input: &[T], d_in: usize, out: &mut [T], d_out: usize, f: &(impl Fn(&[T], &mut [T]) + Sync)) {
+    out.chunks_mut(d_out).zip(input.chunks(d_in)).for_each(|(o, i)| f(i, o));
+}
+
+/// The same loop compiled for AVX2 + FMA, so that the row kernels (inlined into it) vectorise
+/// 8-wide; chosen at run time, like gemm's kernels.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn each_row_avx2<T: Real>(
+    input: &[T],
+    d_in: usize,
+    out: &mut [T],
+    d_out: usize,
+    f: &(impl Fn(&[T], &mut [T]) + Sync),
+) {
+    each_row(input, d_in, out, d_out, f)
+}
+
+fn has_avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
+fn each_row_best<T: Real>(input: &[T], d_in: usize, out: &mut [T], d_out: usize, f: &(impl Fn(&[T], &mut [T]) + Sync)) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked above).
+        unsafe { each_row_avx2(input, d_in, out, d_out, f) };
+        return;
+    }
+    each_row(input, d_in, out, d_out, f)
+}
+
+/// Run `f(row_in, row_out)` over rows of `d_in` / `d_out` elements, in parallel for big inputs.
+fn rows<T: Real>(input: &[T], d_in: usize, out: &mut [T], d_out: usize, f: impl Fn(&[T], &mut [T]) + Sync) {
+    if input.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        out.par_chunks_mut(d_out * ROWS_PER_TASK)
+            .zip(input.par_chunks(d_in * ROWS_PER_TASK))
+            .for_each(|(o, i)| each_row_best(i, d_in, o, d_out, &f));
+    } else {
+        each_row_best(input, d_in, out, d_out, &f);
+    }
+}
+
+fn to_vec<T: Real>(t: &Tensor) -> Result<Vec<T>> {
+    t.flatten_all()?.to_vec1::<T>()
+}
+
+// ---------------------------------------------------------------- softmax
+
+struct Softmax;
+
+#[inline(always)]
+fn softmax_row<T: Real>(x: &[T], y: &mut [T]) {
+    let m = max8(x);
+    for (o, &v) in y.iter_mut().zip(x) {
+        *o = (v - m).fexp();
+    }
+    let inv = T::one() / sum8(y.len(), |i| y[i]);
+    y.iter_mut().for_each(|o| *o = *o * inv);
+}
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "nbagent-softmax-last"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = l.dims()[l.dims().len() - 1];
+        let out = match s.dtype() {
+            DType::F32 => {
+                let x = slice::<f32>(s, l)?;
+                let mut y = vec![0f32; x.len()];
+                rows(x, d, &mut y, d, softmax_row);
+                CpuStorage::F32(y)
+            }
+            DType::F64 => {
+                let x = slice::<f64>(s, l)?;
+                let mut y = vec![0f64; x.len()];
+                rows(x, d, &mut y, d, softmax_row);
+                CpuStorage::F64(y)
+            }
+            dt => candle_core::bail!("softmax: dtype {dt:?}"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(res.apply_op2_no_bwd(&grad.contiguous()?, &SoftmaxBwd)?))
+    }
+}
+
+/// `dx = y * (g - sum(g * y))` per row, from (y, g).
+struct SoftmaxBwd;
+
+fn softmax_bwd_rows<T: Real>(y: &[T], g: &[T], d: usize) -> Vec<T> {
+    let mut out = vec![T::zero(); y.len()];
+    let f = |(o, (yr, gr)): (&mut [T], (&[T], &[T]))| {
+        let dot = sum8(yr.len(), |i| yr[i] * gr[i]);
+        for ((o, &p), &q) in o.iter_mut().zip(yr).zip(gr) {
+            *o = p * (q - dot);
+        }
+    };
+    if y.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        out.par_chunks_mut(d).zip(y.par_chunks(d).zip(g.par_chunks(d))).for_each(f);
+    } else {
+        out.chunks_mut(d).zip(y.chunks(d).zip(g.chunks(d))).for_each(f);
+    }
+    out
+}
+
+impl CustomOp2 for SoftmaxBwd {
+    fn name(&self) -> &'static str {
+        "nbagent-softmax-bwd"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = l1.dims()[l1.dims().len() - 1];
+        let out = match s1.dtype() {
+            DType::F32 => CpuStorage::F32(softmax_bwd_rows(slice::<f32>(s1, l1)?, slice::<f32>(s2, l2)?, d)),
+            DType::F64 => CpuStorage::F64(softmax_bwd_rows(slice::<f64>(s1, l1)?, slice::<f64>(s2, l2)?, d)),
+            dt => candle_core::bail!("softmax bwd: dtype {dt:?}"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last dimension, with a backward.
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Softmax)
+}
+
+// ---------------------------------------------------------------- LayerNorm
+
+struct LayerNormOp {
+    eps: f64,
+}
+
+#[inline(always)]
+fn mean_var<T: Real>(x: &[T]) -> (T, T) {
+    let n = <T as candle_core::WithDType>::from_f64(x.len() as f64);
+    let mean = sum8(x.len(), |i| x[i]) / n;
+    let var = sum8(x.len(), |i| (x[i] - mean) * (x[i] - mean)) / n;
+    (mean, var)
+}
+
+#[inline(always)]
+fn ln_row<T: Real>(x: &[T], w: &[T], b: &[T], y: &mut [T], eps: T) {
+    let (mean, var) = mean_var(x);
+    let inv = T::one() / (var + eps).sqrt();
+    for i in 0..x.len() {
+        y[i] = (x[i] - mean) * inv * w[i] + b[i];
+    }
+}
+
+fn ln_fwd<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
+    let d = w.len();
+    let mut y = vec![T::zero(); x.len()];
+    let eps = <T as candle_core::WithDType>::from_f64(eps);
+    rows(x, d, &mut y, d, |xr, yr| ln_row(xr, w, b, yr, eps));
+    y
+}
+
+/// (dx, dw, db) of LayerNorm for rows of `x` and upstream `g`.
+fn ln_bwd<T: Real>(x: &[T], w: &[T], g: &[T], eps: f64) -> (Vec<T>, Vec<T>, Vec<T>) {
+    let d = w.len();
+    let eps = <T as candle_core::WithDType>::from_f64(eps);
+    let n = <T as candle_core::WithDType>::from_f64(d as f64);
+    let mut dx = vec![T::zero(); x.len()];
+    // per-row dx in parallel; dw/db summed over rows afterwards in a fixed order
+    let row = |(dxr, (xr, gr)): (&mut [T], (&[T], &[T]))| {
+        let (mean, var) = mean_var(xr);
+        let inv = T::one() / (var + eps).sqrt();
+        let s1 = sum8(d, |i| gr[i] * w[i]);
+        let s2 = sum8(d, |i| gr[i] * w[i] * (xr[i] - mean) * inv);
+        let (m1, m2) = (s1 / n, s2 / n);
+        for i in 0..d {
+            let xh = (xr[i] - mean) * inv;
+            dxr[i] = inv * (gr[i] * w[i] - m1 - xh * m2);
+        }
+    };
+    if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        dx.par_chunks_mut(d).zip(x.par_chunks(d).zip(g.par_chunks(d))).for_each(row);
+    } else {
+        dx.chunks_mut(d).zip(x.chunks(d).zip(g.chunks(d))).for_each(row);
+    }
+    let mut dw = vec![T::zero(); d];
+    let mut db = vec![T::zero(); d];
+    for (xr, gr) in x.chunks(d).zip(g.chunks(d)) {
+        let (mean, var) = mean_var(xr);
+        let inv = T::one() / (var + eps).sqrt();
+        for i in 0..d {
+            dw[i] = dw[i] + gr[i] * (xr[i] - mean) * inv;
+            db[i] = db[i] + gr[i];
+        }
+    }
+    (dx, dw, db)
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "nbagent-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let out = match s1.dtype() {
+            DType::F32 => CpuStorage::F32(ln_fwd(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, self.eps)),
+            DType::F64 => CpuStorage::F64(ln_fwd(slice(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, self.eps)),
+            dt => candle_core::bail!("layer norm: dtype {dt:?}"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (shape, d, dev) = (x.shape().clone(), w.dim(0)?, x.device().clone());
+        let (dx, dw, db) = match x.dtype() {
+            DType::F32 => {
+                let (a, b, c) = ln_bwd::<f32>(&to_vec(x)?, &to_vec(w)?, &to_vec(grad)?, self.eps);
+                (Tensor::from_vec(a, shape, &dev)?, Tensor::from_vec(b, d, &dev)?, Tensor::from_vec(c, d, &dev)?)
+            }
+            DType::F64 => {
+                let (a, b, c) = ln_bwd::<f64>(&to_vec(x)?, &to_vec(w)?, &to_vec(grad)?, self.eps);
+                (Tensor::from_vec(a, shape, &dev)?, Tensor::from_vec(b, d, &dev)?, Tensor::from_vec(c, d, &dev)?)
+            }
+            dt => candle_core::bail!("layer norm bwd: dtype {dt:?}"),
+        };
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// LayerNorm over the last dimension with weight and bias, with a backward for all three.
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(w, b, LayerNormOp { eps })
+}
+
+// ---------------------------------------------------------------- bias add
+
+/// `x [.., d] + b [d]`; the bias gradient is a row sum in one contiguous pass (candle's
+/// broadcast-add backward reduces over the leading dims element by element).
+struct BiasAdd;
+
+fn bias_add<T: Real>(x: &[T], b: &[T]) -> Vec<T> {
+    let d = b.len();
+    let mut y = vec![T::zero(); x.len()];
+    rows(x, d, &mut y, d, |xr, yr| {
+        for i in 0..d {
+            yr[i] = xr[i] + b[i];
+        }
+    });
+    y
+}
+
+fn col_sums<T: Real>(g: &[T], d: usize) -> Vec<T> {
+    let mut s = vec![T::zero(); d];
+    for r in g.chunks(d) {
+        for i in 0..d {
+            s[i] = s[i] + r[i];
+        }
+    }
+    s
+}
+
+impl CustomOp2 for BiasAdd {
+    fn name(&self) -> &'static str {
+        "nbagent-bias-add"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let out = match s1.dtype() {
+            DType::F32 => CpuStorage::F32(bias_add(slice::<f32>(s1, l1)?, slice::<f32>(s2, l2)?)),
+            DType::F64 => CpuStorage::F64(bias_add(slice::<f64>(s1, l1)?, slice::<f64>(s2, l2)?)),
+            dt => candle_core::bail!("bias add: dtype {dt:?}"),
+        };
+        Ok((out, l1.shape().clone()))
+    }
+
+    fn bwd(&self, _x: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let d = b.dim(0)?;
+        let db = match grad.dtype() {
+            DType::F32 => Tensor::from_vec(col_sums::<f32>(&to_vec(grad)?, d), d, grad.device())?,
+            DType::F64 => Tensor::from_vec(col_sums::<f64>(&to_vec(grad)?, d), d, grad.device())?,
+            dt => candle_core::bail!("bias add bwd: dtype {dt:?}"),
+        };
+        Ok((Some(grad.clone()), Some(db)))
+    }
+}
+
+/// `x + b` broadcast over the last dimension.
+pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(&b.contiguous()?, BiasAdd)
+}
+
+// ---------------------------------------------------------------- GEGLU
+
+struct Geglu;
+
+const FRAC_1_SQRT_2: f64 = std::f64::consts::FRAC_1_SQRT_2;
+/// 1 / sqrt(2 pi)
+const INV_SQRT_2PI: f64 = 0.398_942_280_401_432_7;
+
+#[inline(always)]
+fn gelu<T: Real>(g: T) -> T {
+    let half = <T as candle_core::WithDType>::from_f64(0.5);
+    half * g * (T::one() + (g * <T as candle_core::WithDType>::from_f64(FRAC_1_SQRT_2)).erf())
+}
+
+fn geglu_fwd<T: Real>(x: &[T], h: usize) -> Vec<T> {
+    let mut y = vec![T::zero(); x.len() / 2];
+    rows(x, 2 * h, &mut y, h, |xr, yr| {
+        for i in 0..h {
+            yr[i] = xr[i] * gelu(xr[h + i]);
+        }
+    });
+    y
+}
+
+fn geglu_bwd<T: Real>(x: &[T], g: &[T], h: usize) -> Vec<T> {
+    // rows of [x (2h) | g (h)] -> dx (2h), so the shared row loop (AVX2, threads) applies
+    let mut packed = Vec::with_capacity(x.len() + g.len());
+    for (xr, gr) in x.chunks(2 * h).zip(g.chunks(h)) {
+        packed.extend_from_slice(xr);
+        packed.extend_from_slice(gr);
+    }
+    let mut dx = vec![T::zero(); x.len()];
+    rows(&packed, 3 * h, &mut dx, 2 * h, |pr, dr| geglu_bwd_row(&pr[..2 * h], &pr[2 * h..], dr, h));
+    dx
+}
+
+#[inline(always)]
+fn geglu_bwd_row<T: Real>(xr: &[T], gr: &[T], dr: &mut [T], h: usize) {
+    {
+        for i in 0..h {
+            let (a, z) = (xr[i], xr[h + i]);
+            let cdf = <T as candle_core::WithDType>::from_f64(0.5) * (T::one() + (z * <T as candle_core::WithDType>::from_f64(FRAC_1_SQRT_2)).erf());
+            let pdf = <T as candle_core::WithDType>::from_f64(INV_SQRT_2PI) * (<T as candle_core::WithDType>::from_f64(-0.5) * z * z).fexp();
+            dr[i] = gr[i] * z * cdf;
+            dr[h + i] = gr[i] * a * (cdf + z * pdf);
+        }
+    }
+}
+
+impl CustomOp1 for Geglu {
+    fn name(&self) -> &'static str {
+        "nbagent-geglu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let dims = l.dims();
+        let two_h = dims[dims.len() - 1];
+        if two_h % 2 != 0 {
+            candle_core::bail!("geglu: last dimension {two_h} is odd");
+        }
+        let mut out_dims = dims.to_vec();
+        *out_dims.last_mut().expect("rank >= 1") = two_h / 2;
+        let out = match s.dtype() {
+            DType::F32 => CpuStorage::F32(geglu_fwd(slice::<f32>(s, l)?, two_h / 2)),
+            DType::F64 => CpuStorage::F64(geglu_fwd(slice::<f64>(s, l)?, two_h / 2)),
+            dt => candle_core::bail!("geglu: dtype {dt:?}"),
+        };
+        Ok((out, Shape::from(out_dims)))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let h = arg.dim(candle_core::D::Minus1)? / 2;
+        let (shape, dev) = (arg.shape().clone(), arg.device().clone());
+        let dx = match arg.dtype() {
+            DType::F32 => Tensor::from_vec(geglu_bwd::<f32>(&to_vec(arg)?, &to_vec(grad)?, h), shape, &dev)?,
+            DType::F64 => Tensor::from_vec(geglu_bwd::<f64>(&to_vec(arg)?, &to_vec(grad)?, h), shape, &dev)?,
+            dt => candle_core::bail!("geglu bwd: dtype {dt:?}"),
+        };
+        Ok(Some(dx))
+    }
+}
+
+/// `a * gelu(g)` of the two halves of the last dimension (erf GELU, as torch's default).
+pub fn geglu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Geglu)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn close(a: &Tensor, b: &Tensor, tol: f64) {
+        let a: Vec<f64> = a.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1().unwrap();
+        let b: Vec<f64> = b.flatten_all().unwrap().to_dtype(DType::F64).unwrap().to_vec1().unwrap();
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < tol, "{x} vs {y}");
+        }
+    }
+
+    #[test]
+    fn fused_forwards_match_candle_compositions() {
+        let dev = Device::Cpu;
+        // big enough to take the parallel path as well
+        let x = Tensor::randn(0f32, 2.0, (4, 64, 257), &dev).unwrap();
+        close(&softmax_last(&x).unwrap(), &candle_nn::ops::softmax(&x, candle_core::D::Minus1).unwrap(), 1e-6);
+        let w = Tensor::randn(1f32, 0.5, 257, &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.5, 257, &dev).unwrap();
+        let slow = candle_nn::ops::layer_norm_slow(&x, &w, &b, 1e-5).unwrap();
+        close(&layer_norm(&x, &w, &b, 1e-5).unwrap(), &slow, 1e-4);
+        let x = Tensor::randn(0f32, 1.0, (4, 64, 256), &dev).unwrap();
+        for v in [-3.0f32, -0.7, 0.0, 0.3, 1.1, 2.5, 6.0] {
+            assert!((Real::erf(v) as f64 - libm::erf(v as f64)).abs() < 3e-7, "erf({v})");
+        }
+        for i in -800..=800 {
+            let v = i as f32 * 0.1;
+            let (got, want) = (exp_f32(v) as f64, (v as f64).exp());
+            assert!(((got - want) / want).abs() < 3e-7, "exp({v}): {got} vs {want}");
+        }
+        let a = x.narrow(2, 0, 128).unwrap();
+        let g = x.narrow(2, 128, 128).unwrap();
+        close(&geglu(&x).unwrap(), &a.mul(&g.gelu_erf().unwrap()).unwrap(), 1e-5);
+    }
+}
