@@ -1,0 +1,143 @@
+//! `nbagent train` end to end on the tiny model: a run that is killed and resumed ends with the
+//! same bits as one that never stopped; bad input is refused with exit code 2 and leaves the run
+//! directory as it was.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn nbagent(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_nbagent")).args(args).current_dir(cwd).output().expect("binary runs")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+const SETTING: &str = r#"
+name = "tiny-joint"
+model = "tiny"
+method = "joint"
+seed = 3
+episodes = 2
+
+[train]
+batch = 2
+lr = 5e-4
+warmup = 2
+schedule = "cosine"
+clip_norm = 10.0
+log_every = 1
+checkpoint_every = 3
+
+[[stages]]
+skills = ["pick_up_cup", "open_grill"]
+iterations = 7
+"#;
+
+fn setup(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    let o = nbagent(
+        &["demos", "--suite", "kitchen", "--skills", "pick_up_cup,open_grill", "--episodes", "2", "--out", data.to_str().unwrap()],
+        dir,
+    );
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let s = dir.join("tiny.toml");
+    std::fs::write(&s, SETTING).unwrap();
+    s
+}
+
+fn train(dir: &Path, setting: &Path, run: &str, extra: &[&str]) -> Output {
+    let mut args = vec!["train", "--setting", setting.to_str().unwrap(), "--run", run, "--data", "data", "--threads", "2"];
+    args.extend_from_slice(extra);
+    nbagent(&args, dir)
+}
+
+fn final_weights(dir: &Path, run: &str) -> Vec<u8> {
+    std::fs::read(dir.join(run).join("checkpoints/stage0-iter0000007/model.safetensors")).unwrap()
+}
+
+#[test]
+fn a_killed_run_resumes_to_the_same_bits() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let setting = setup(dir);
+
+    let o = train(dir, &setting, "straight", &[]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(text(&o).contains("finished"), "{}", text(&o));
+
+    // killed after 4 iterations (one checkpoint at 3), then resumed from it
+    let o = train(dir, &setting, "killed", &["--stop-after", "4"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(text(&o).contains("stopped"));
+    assert_eq!(std::fs::read_to_string(dir.join("killed/checkpoints/LATEST")).unwrap(), "stage0-iter0000003");
+    let o = train(dir, &setting, "killed", &["--resume"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(text(&o).contains("resuming"), "{}", text(&o));
+
+    assert_eq!(final_weights(dir, "straight"), final_weights(dir, "killed"), "resumed weights differ");
+    let opt = |r: &str| std::fs::read(dir.join(r).join("checkpoints/stage0-iter0000007/optimizer.safetensors")).unwrap();
+    assert_eq!(opt("straight"), opt("killed"));
+    // the log has one line per iteration, and the same losses
+    let losses = |r: &str| -> Vec<(u64, f64)> {
+        std::fs::read_to_string(dir.join(r).join("train_log.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| {
+                let v: serde_json::Value = serde_json::from_str(l).unwrap();
+                (v["iter"].as_u64().unwrap(), v["loss"].as_f64().unwrap())
+            })
+            .collect()
+    };
+    let a = losses("straight");
+    assert_eq!(a.iter().map(|x| x.0).collect::<Vec<_>>(), (1..=7).collect::<Vec<_>>());
+    assert_eq!(a, losses("killed"));
+    assert!(a.iter().all(|x| x.1.is_finite() && x.1 > 0.0));
+    // the state records the stage as done, with the parameter count
+    let st: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("straight/checkpoints/stage0-iter0000007/state.json")).unwrap())
+            .unwrap();
+    assert_eq!(st["stage_done"], true);
+    assert_eq!(st["format"], "nbagent-checkpoint-1");
+
+    // bad input: exit 2 and the run directory untouched
+    let before = final_weights(dir, "straight");
+    let o = train(dir, &setting, "straight", &[]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("already holds a run"), "{}", text(&o));
+    let other = dir.join("other.toml");
+    std::fs::write(&other, SETTING.replace("seed = 3", "seed = 4")).unwrap();
+    let o = train(dir, &other, "straight", &["--resume"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("another setting"), "{}", text(&o));
+    // another model size is another setting too (the weights check itself is a unit test)
+    let bigger = dir.join("bigger.toml");
+    std::fs::write(&bigger, SETTING.replace("model = \"tiny\"", "model = \"cpu\"")).unwrap();
+    let o = train(dir, &bigger, "straight", &["--resume"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert_eq!(final_weights(dir, "straight"), before);
+}
+
+#[test]
+fn bad_settings_exit_2_naming_the_problem() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let o = nbagent(&["train", "--setting", "kitchen-9-9"], dir);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("no setting named"), "{}", text(&o));
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, SETTING.replace("\"open_grill\"", "\"open_the_fridge\"")).unwrap();
+    let o = nbagent(&["train", "--setting", bad.to_str().unwrap()], dir);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("open_the_fridge"), "{}", text(&o));
+    std::fs::write(&bad, SETTING.replace("batch = 2", "batch = 2\nbatchsize = 4")).unwrap();
+    let o = nbagent(&["train", "--setting", bad.to_str().unwrap()], dir);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("batchsize"), "{}", text(&o));
+    // no demos recorded
+    let good = dir.join("good.toml");
+    std::fs::write(&good, SETTING).unwrap();
+    let o = nbagent(&["train", "--setting", good.to_str().unwrap(), "--data", "nowhere", "--run", "r"], dir);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("nbagent demos"), "{}", text(&o));
+}
