@@ -1,0 +1,84 @@
+//! Training-step speed of the CPU default policy (`configs/model/cpu.toml`: 32^3 voxels in 512
+//! patch tokens of 64, 77 language tokens, 128 latents x 128, 1 cross + 4 self-attention blocks of
+//! 4 heads, decoder back to the 512 tokens), batch 4: forward + backward + LAMB, as
+//! `nbagent train` runs it (data-parallel workers over single-threaded candle ops).
+//! `cargo bench --bench policy`. Peer (stack-notes): PyTorch 2.15 (MKL) on this machine, the same
+//! architecture with AdamW: 16.2 it/s on 2 threads, 10.6 on 1.
+//!
+//! Also times one forward pass of the paper-size model (100^3, 2048 x 512 latents, depth 6).
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use nbagent::config::setting::load_model;
+use nbagent::lang::Encoded;
+use nbagent::model::policy::Policy;
+use nbagent::train::data::Sample;
+use nbagent::train::run::batch_grads;
+use nbagent::train::{Lamb, LambConfig};
+use nbagent::voxel::{DiscreteAction, CHANNELS};
+use rand::Rng;
+use std::sync::Arc;
+use std::time::Instant;
+
+fn samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> {
+    let mut rng = nbagent::util::rng_for(0, "bench-policy");
+    (0..b)
+        .map(|i| Sample {
+            skill: i % 2,
+            voxels: (0..CHANNELS * grid * grid * grid).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+            proprio: [1.0, 0.04, 0.04, 0.5],
+            lang: Arc::new(Encoded {
+                tokens: (0..lang_len * 384).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+                mask: vec![1.0; lang_len],
+                sentence: vec![0.05; 384],
+                n_tokens: lang_len,
+            }),
+            target: DiscreteAction {
+                voxel: [i * 3 % grid, 5, 7],
+                rotation: [0, 36, 71],
+                gripper_open: i % 2 == 0,
+                ignore_collisions: false,
+            },
+        })
+        .collect()
+}
+
+fn train_step(c: &mut Criterion) {
+    nbagent::util::set_compute_threads(1);
+    nbagent::util::tune_allocator();
+    let cfg = load_model("cpu").expect("cpu model");
+    let policy = Policy::new(&cfg, false, 0).expect("builds");
+    eprintln!("cpu default: {} parameters", policy.total_params());
+    let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).expect("optimiser");
+    let batch = samples(cfg.grid, cfg.lang_len, 4);
+    let mut g = c.benchmark_group("train_step");
+    g.sample_size(20);
+    for workers in [1usize, 2] {
+        g.bench_function(format!("cpu_default_batch4_threads{workers}"), |b| {
+            b.iter(|| {
+                let (grads, _) = batch_grads(&policy, &opt, batch.clone(), None, workers).expect("step");
+                opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
+            })
+        });
+    }
+    g.finish();
+}
+
+fn paper_forward(_c: &mut Criterion) {
+    let cfg = load_model("paper").expect("paper model");
+    let t = Instant::now();
+    let policy = Policy::new(&cfg, false, 0).expect("builds");
+    let built = t.elapsed().as_secs_f64();
+    let s = samples(cfg.grid, cfg.lang_len, 1);
+    let batch = nbagent::train::data::to_batch(s, cfg.grid, cfg.lang_len, &candle_core::Device::Cpu).expect("batch");
+    let t = Instant::now();
+    let out = policy.model.forward(&batch.voxels, &batch.proprio, &batch.lang, None).expect("forward");
+    let fwd = t.elapsed().as_secs_f64();
+    assert_eq!(out.translation.dims(), &[1, 100 * 100 * 100]);
+    eprintln!(
+        "paper model: {} parameters, built in {built:.1} s, one forward pass (batch 1, 100^3) in {fwd:.2} s",
+        policy.total_params()
+    );
+}
+
+criterion_group!(benches, train_step, paper_forward);
+criterion_main!(benches);
