@@ -21,6 +21,11 @@ impl Linear {
     pub fn weight(&self) -> &Tensor {
         &self.weight
     }
+
+    /// A bias-free layer over a given weight (e.g. stacked projections).
+    pub fn from_weight(weight: Tensor) -> Linear {
+        Linear { weight, bias: None }
+    }
 }
 
 pub fn linear(inp: usize, out: usize, vb: VarBuilder) -> Result<Linear> {
@@ -182,11 +187,38 @@ impl Attention {
         let (h, d) = (self.heads, self.dim_head);
         let split =
             |t: Tensor, len: usize| -> Result<Tensor> { t.reshape((b, len, h, d))?.transpose(1, 2)?.contiguous() };
-        let q = split(proj(&self.to_q, queries, |l| &l.q)?, n)?;
-        let k = split(proj(&self.to_k, context, |l| &l.k)?, m)?;
-        let v = split(proj(&self.to_v, context, |l| &l.v)?, m)?;
         let scale = (d as f64).powf(-0.5);
-        let att = (q.matmul(&k.t()?)? * scale)?;
+        let inner = h * d;
+        // k and v (and q in self-attention) in one matmul over the stacked weights: one pass over
+        // the input and one gradient into it instead of two or three
+        let (q, k, v) = if queries.id() == context.id() {
+            let w = Tensor::cat(&[self.to_q.weight(), self.to_k.weight(), self.to_v.weight()], 0)?;
+            let qkv = Linear::from_weight(w).forward(queries)?;
+            let mut q = qkv.narrow(2, 0, inner)?;
+            let mut k = qkv.narrow(2, inner, inner)?;
+            let mut v = qkv.narrow(2, 2 * inner, inner)?;
+            if let Some((l, c)) = lora {
+                q = (q + l.q.forward(queries, c)?)?;
+                k = (k + l.k.forward(queries, c)?)?;
+                v = (v + l.v.forward(queries, c)?)?;
+            }
+            (q, k, v)
+        } else {
+            let w = Tensor::cat(&[self.to_k.weight(), self.to_v.weight()], 0)?;
+            let kv = Linear::from_weight(w).forward(context)?;
+            let mut k = kv.narrow(2, 0, inner)?;
+            let mut v = kv.narrow(2, inner, inner)?;
+            if let Some((l, c)) = lora {
+                k = (k + l.k.forward(context, c)?)?;
+                v = (v + l.v.forward(context, c)?)?;
+            }
+            (proj(&self.to_q, queries, |l| &l.q)?, k, v)
+        };
+        // the scale on q (n x d) rather than on the scores (n x m)
+        let q = split((q * scale)?, n)?;
+        let k = split(k, m)?;
+        let v = split(v, m)?;
+        let att = q.matmul(&k.t()?)?;
         let att = super::fused::softmax_last(&att)?;
         let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, h * d))?;
         proj(&self.to_out, &out, |l| &l.o)
@@ -295,6 +327,18 @@ mod tests {
                 let ctx = Tensor::randn(0.0f64, 1.0, (2, 5, 3), &Device::Cpu)?;
                 let att = Attention::new(4, 3, 2, 3, 4, vb)?;
                 Ok(Box::new(move |x: &Tensor| att.forward(x, &ctx)))
+            },
+            &[2, 3, 4],
+        );
+    }
+
+    #[test]
+    fn self_attention_gradients_are_right() {
+        grad_check(
+            &|vb| {
+                let att = Attention::new(4, 4, 2, 3, 4, vb.pp("att"))?.with_lora(2, 2, vb.pp("lora"))?;
+                let codes = Codes::new(&[0, 1], &Device::Cpu)?;
+                Ok(Box::new(move |x: &Tensor| att.forward_coded(x, x, Some(&codes))))
             },
             &[2, 3, 4],
         );

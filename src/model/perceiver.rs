@@ -249,7 +249,10 @@ impl PerceiverIO {
         let prop = lrelu(&self.proprio.forward(proprio)?)?.unsqueeze(1)?.broadcast_as((b, t, c.token_dim / 2))?;
         let tokens = Tensor::cat(&[&vox_tokens, &prop.contiguous()?], D::Minus1)?;
         let lang = self.lang.forward(lang)?;
-        let seq = Tensor::cat(&[&lang, &tokens], 1)?.broadcast_add(&self.pos)?;
+        let seq = Tensor::cat(&[&lang, &tokens], 1)?;
+        let (_, sl, sd) = seq.dims3()?;
+        // the positions as a bias over the flattened sequence: its gradient is one column sum
+        let seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &self.pos.reshape(sl * sd)?)?.reshape((b, sl, sd))?;
         // latents
         let (mut x, codes) = match (&self.latents, codes) {
             (Latents::Shared(l), _) => (l.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?, None),
@@ -265,13 +268,13 @@ impl PerceiverIO {
         for blk in &self.blocks {
             x = blk.forward(&x, None, codes)?;
         }
-        // decoder back to the tokens (no residual), language outputs dropped
+        // decoder back to the voxel tokens (no residual); PerAct decodes the language positions too
+        // and drops them, which changes nothing else, so they are not decoded here
         let dec = self.decoder.forward_coded(
-            &self.decoder_norm_q.forward(&seq)?,
+            &self.decoder_norm_q.forward(&seq.narrow(1, c.lang_len, t)?)?,
             &self.decoder_norm_ctx.forward(&x)?,
             codes,
         )?;
-        let dec = dec.narrow(1, c.lang_len, t)?;
         // translation: each token's p^3 voxel logits from its decoded features and its patch token,
         // unpatchified to the grid: [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
         let u = Tensor::cat(&[&dec, &vox_tokens], D::Minus1)?;
