@@ -238,6 +238,35 @@ impl Episode {
         EpisodeResult { success: done, keyframes: executed, steps: self.world.steps - start, error: None }
     }
 
+    /// Closed loop, one action at a time: run `a`, stopping at the first successful step.
+    /// `Ok(true)` on success; an executor refusal is returned as the error (the episode ends).
+    pub fn step_action(&mut self, a: &KeyframeAction) -> Result<bool, ExecError> {
+        let task = &mut self.task;
+        let mut done = false;
+        Executor::execute(&mut self.world, a, &mut |w| {
+            task.step(w);
+            if task.success(w) {
+                done = true;
+                Control::Stop
+            } else {
+                Control::Continue
+            }
+        })?;
+        Ok(done || task.success(&self.world))
+    }
+
+    /// After the last closed-loop action: let the scene settle for `TAIL_STEPS`, checking success.
+    pub fn settle(&mut self) -> bool {
+        for _ in 0..TAIL_STEPS {
+            self.world.step();
+            self.task.step(&mut self.world);
+            if self.task.success(&self.world) {
+                return true;
+            }
+        }
+        false
+    }
+
     /// A random policy: `n` keyframes uniform over the workspace, random rotations, gripper
     /// and collision flags (the control that the success tests are not trivially true).
     pub fn random_actions(rng: &mut ChaCha8Rng, n: usize) -> Vec<KeyframeAction> {
