@@ -10,6 +10,7 @@ pub mod eval;
 pub mod lang;
 pub mod model;
 pub mod sim;
+pub mod strategy;
 pub mod train;
 pub mod util;
 pub mod viz;

@@ -29,6 +29,10 @@ clip_norm = 10.0
 log_every = 1
 checkpoint_every = 3
 
+[eval]
+episodes = 2
+max_actions = 3
+
 [[stages]]
 skills = ["pick_up_cup", "open_grill"]
 iterations = 7

@@ -32,6 +32,21 @@ pub struct TrainArgs {
     /// Override the seed.
     #[arg(long)]
     pub seed: Option<u64>,
+    /// Override the method: joint, ft, er, nbagent.
+    #[arg(long)]
+    pub method: Option<String>,
+    /// Task order (1 = the paper's IDs; 2 and 3 are the setting's fixed permutations).
+    #[arg(long)]
+    pub order: Option<usize>,
+    /// Override the evaluation episodes per skill.
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+    /// Simulator config (default: the built-in configs/sim.toml).
+    #[arg(long)]
+    pub sim_config: Option<PathBuf>,
+    /// Skip the closed-loop evaluation after each stage.
+    #[arg(long)]
+    pub no_eval: bool,
     /// Stop after this many iterations as if killed (to test --resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
@@ -40,6 +55,23 @@ pub struct TrainArgs {
 pub fn run(a: TrainArgs) -> Result<i32> {
     crate::util::set_compute_threads(a.threads);
     let mut setting = Setting::load(&a.setting)?;
+    if let Some(o) = a.order {
+        setting = setting.with_order(o, std::path::Path::new(&a.setting))?;
+    }
+    if let Some(m) = &a.method {
+        setting.method = crate::config::setting::Method::parse(m)
+            .ok_or_else(|| anyhow::anyhow!("--method {m:?}: one of joint, ft, er, nbagent"))?;
+        if setting.method == crate::config::setting::Method::Joint && setting.stages.len() != 1 {
+            anyhow::bail!("--method joint: joint training is one stage; use a joint setting (kitchen-joint, living-joint)");
+        }
+    }
+    if let Some(n) = a.eval_episodes {
+        if n == 0 {
+            anyhow::bail!("--eval-episodes 0: give at least 1");
+        }
+        setting.eval.episodes = n;
+    }
+    let sim = crate::config::SimConfig::load(a.sim_config.as_deref())?;
     if let Some(n) = a.iterations {
         if n == 0 {
             anyhow::bail!("--iterations 0: give at least 1");
@@ -60,6 +92,8 @@ pub fn run(a: TrainArgs) -> Result<i32> {
         resume: a.resume,
         stop_after: a.stop_after,
         progress: true,
+        sim,
+        evaluate: !a.no_eval,
     };
     let summary = train(&setting, &opts)?;
     for s in &summary.stages {

@@ -23,13 +23,77 @@ pub const MODELS: &[(&str, &str)] = &[
 pub enum Method {
     /// One stage over every skill: the multi-task upper bound (PerAct in the paper's tables).
     Joint,
+    /// Fine-Tuning: every stage trains all parameters on the current skills only.
+    Ft,
+    /// Experience replay: half of every batch from the replay memory of old skills.
+    Er,
+    /// NBAgent: SEP (skill bank, skill latents and LoRA) + SRD (KL to the previous stage's policy
+    /// on memory samples) with replay; SSR is not in yet.
+    Nbagent,
 }
 
 impl Method {
     pub fn name(self) -> &'static str {
         match self {
             Method::Joint => "joint",
+            Method::Ft => "ft",
+            Method::Er => "er",
+            Method::Nbagent => "nbagent",
         }
+    }
+
+    pub fn parse(s: &str) -> Option<Method> {
+        [Method::Joint, Method::Ft, Method::Er, Method::Nbagent].into_iter().find(|m| m.name() == s)
+    }
+}
+
+/// Closed-loop evaluation after each stage.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EvalConfig {
+    /// Test episodes per skill (paper: 25).
+    #[serde(default = "default_eval_episodes")]
+    pub episodes: usize,
+    /// Keyframe actions per episode at most (paper: 25).
+    #[serde(default = "default_eval_episodes")]
+    pub max_actions: usize,
+    /// Evaluate every skill of the setting after every stage (the full matrix), not only the
+    /// skills seen so far.
+    #[serde(default = "default_true")]
+    pub all_skills: bool,
+}
+
+fn default_eval_episodes() -> usize {
+    25
+}
+
+impl Default for EvalConfig {
+    fn default() -> Self {
+        EvalConfig { episodes: 25, max_actions: 25, all_skills: true }
+    }
+}
+
+/// SRD (paper Eq. 10): weight lambda_2 and temperature tau.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SrdConfig {
+    #[serde(default = "default_lambda2")]
+    pub lambda: f64,
+    /// The paper leaves tau open; 2 is LwF's temperature.
+    #[serde(default = "default_tau")]
+    pub tau: f64,
+}
+
+fn default_lambda2() -> f64 {
+    0.2
+}
+fn default_tau() -> f64 {
+    2.0
+}
+
+impl Default for SrdConfig {
+    fn default() -> Self {
+        SrdConfig { lambda: 0.2, tau: 2.0 }
     }
 }
 
@@ -116,8 +180,41 @@ pub struct Setting {
     pub iteration_scale: Option<f64>,
     #[serde(default = "default_routing")]
     pub routing: Routing,
+    /// Replay memory: episodes kept per old skill (paper: 4), chosen at random by the seed.
+    #[serde(default = "default_memory")]
+    pub memory: usize,
     pub train: TrainConfig,
+    #[serde(default)]
+    pub eval: EvalConfig,
+    #[serde(default)]
+    pub srd: SrdConfig,
+    /// The stages, either listed (`[[stages]]`) or made from `skills` (task order 1, the paper's
+    /// IDs), `base` skills in the first stage and `step` in each later one, with
+    /// `base_iterations` / `step_iterations`; `orders` holds task orders 2 and 3 (permutations of
+    /// `skills`), picked with `order` (or `--order`).
+    #[serde(default)]
     pub stages: Vec<Stage>,
+    #[serde(default)]
+    pub skills: Vec<String>,
+    #[serde(default)]
+    pub base: usize,
+    #[serde(default)]
+    pub step: usize,
+    #[serde(default)]
+    pub base_iterations: u64,
+    #[serde(default)]
+    pub step_iterations: u64,
+    #[serde(default)]
+    pub orders: std::collections::BTreeMap<String, Vec<String>>,
+    #[serde(default = "default_order")]
+    pub order: usize,
+}
+
+fn default_memory() -> usize {
+    crate::data::memory::DEFAULT_PER_SKILL
+}
+fn default_order() -> usize {
+    1
 }
 
 fn default_routing() -> Routing {
@@ -143,14 +240,75 @@ impl Setting {
     }
 
     pub fn from_toml(text: &str, origin: &Path) -> Result<Setting, ConfigError> {
-        let s: Setting = parse_toml(text, origin)?;
+        let mut s: Setting = parse_toml(text, origin)?;
+        s.expand(&Source(origin.to_path_buf()))?;
         s.validate(&Source(origin.to_path_buf()))?;
         Ok(s)
+    }
+
+    /// Pick task order `order` (1 = `skills`) and rebuild the stages from the plan.
+    pub fn with_order(mut self, order: usize, origin: &Path) -> Result<Setting, ConfigError> {
+        let src = Source(origin.to_path_buf());
+        if self.skills.is_empty() {
+            if order != 1 {
+                return Err(src.invalid("order", order, "1: this setting lists its stages, it has no other orders"));
+            }
+            return Ok(self);
+        }
+        self.order = order;
+        self.stages.clear();
+        self.expand(&src)?;
+        self.validate(&src)?;
+        Ok(self)
+    }
+
+    fn expand(&mut self, src: &Source) -> Result<(), ConfigError> {
+        if self.skills.is_empty() {
+            return Ok(());
+        }
+        if !self.stages.is_empty() {
+            return Err(src.invalid("stages", "[[stages]]", "either [[stages]] or skills/base/step, not both"));
+        }
+        let skills = match self.order {
+            1 => self.skills.clone(),
+            n => match self.orders.get(&n.to_string()) {
+                Some(p) => {
+                    let (mut a, mut b) = (p.clone(), self.skills.clone());
+                    a.sort();
+                    b.sort();
+                    if a != b {
+                        return Err(src.invalid(&format!("orders.{n}"), format!("{p:?}"), "a permutation of `skills`"));
+                    }
+                    p.clone()
+                }
+                None => {
+                    let have: Vec<&String> = self.orders.keys().collect();
+                    return Err(src.invalid("order", n, &format!("1 or one of the orders listed: {have:?}")));
+                }
+            },
+        };
+        if self.base == 0 || self.base > skills.len() {
+            return Err(src.invalid("base", self.base, &format!("between 1 and the {} skills", skills.len())));
+        }
+        let rest = skills.len() - self.base;
+        if rest > 0 && (self.step == 0 || rest % self.step != 0) {
+            return Err(src.invalid("step", self.step, &format!("a divisor of the {rest} skills after the base stage")));
+        }
+        self.stages.push(Stage { skills: skills[..self.base].to_vec(), iterations: self.base_iterations });
+        for chunk in skills[self.base..].chunks(self.step.max(1)) {
+            self.stages.push(Stage { skills: chunk.to_vec(), iterations: self.step_iterations });
+        }
+        Ok(())
     }
 
     /// The model config this setting names.
     pub fn model_config(&self) -> Result<ModelConfig, ConfigError> {
         load_model(&self.model)
+    }
+
+    /// Every skill of the setting, in the order of its stages.
+    pub fn skills_in_order(&self) -> Vec<String> {
+        self.stages.iter().flat_map(|s| s.skills.iter().cloned()).collect()
     }
 
     /// Every skill of the setting, in stage order.
@@ -181,6 +339,12 @@ impl Setting {
                 }
             }
             check_range(src, &format!("stages[{i}].iterations"), st.iterations, 1, 10_000_000)?;
+        }
+        check_range(src, "memory", self.memory, 0, 64)?;
+        check_range(src, "eval.episodes", self.eval.episodes, 1, 10_000)?;
+        check_range(src, "eval.max_actions", self.eval.max_actions, 1, 1000)?;
+        if !(self.srd.tau > 0.0 && self.srd.tau.is_finite()) {
+            return Err(src.invalid("srd.tau", self.srd.tau, "a positive number"));
         }
         if self.method == Method::Joint && self.stages.len() != 1 {
             return Err(src.invalid("method", "\"joint\"", "a single [[stages]] table (joint training is one stage)"));

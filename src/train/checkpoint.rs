@@ -165,3 +165,12 @@ pub fn load_optimizer(dir: &Path, opt: &mut Lamb, st: &State) -> Result<()> {
     opt.steps = st.optimizer_steps;
     Ok(())
 }
+
+/// Rewrite the state of an existing checkpoint (its weights unchanged), atomically.
+pub fn update_state(dir: &Path, state: &State) -> Result<()> {
+    if !dir.join("model.safetensors").is_file() {
+        bail!("{}: no checkpoint to update", dir.display());
+    }
+    crate::util::write_atomic(&dir.join("state.json"), &serde_json::to_vec_pretty(state)?)?;
+    Ok(())
+}

@@ -31,6 +31,8 @@ pub struct Obs {
 #[derive(Debug, Clone)]
 pub struct TrainEpisode {
     pub file: PathBuf,
+    pub seed: u64,
+    pub variation: usize,
     pub instruction: String,
     pub camera: Camera,
     pub obs: Vec<Obs>,
@@ -62,7 +64,15 @@ impl TrainEpisode {
                 rgb: f.rgb[i * px * 3..(i + 1) * px * 3].to_vec(),
             });
         }
-        Ok(TrainEpisode { file: file.to_path_buf(), instruction: ep.instruction.clone(), camera, obs, pairs })
+        Ok(TrainEpisode {
+            file: file.to_path_buf(),
+            seed: ep.seed,
+            variation: ep.variation,
+            instruction: ep.instruction.clone(),
+            camera,
+            obs,
+            pairs,
+        })
     }
 
     fn obs_at(&self, step: usize) -> &Obs {
@@ -136,6 +146,8 @@ pub struct Sample {
     pub proprio: [f32; 4],
     pub lang: Arc<Encoded>,
     pub target: crate::voxel::DiscreteAction,
+    /// Drawn from the replay memory (an old skill).
+    pub memory: bool,
 }
 
 /// A batch as the model takes it.
@@ -184,24 +196,34 @@ impl Batcher {
         };
         let voxels = self.grid.voxelize(&points, &o.rgb)?.to_vec();
         let lang = enc.encode(&ep.instruction)?;
-        Ok(Sample { skill, voxels, proprio: pair.proprio, lang, target })
+        Ok(Sample { skill, voxels, proprio: pair.proprio, lang, target, memory: false })
     }
 
-    /// `b` samples over `skills` (uniform skill, then episode, then pair).
+    /// `b` samples: with a non-empty `memory`, the first `b - b/2` over the current `skills` and
+    /// the other `b/2` over the memory's skills (marked `memory`), each a uniform skill, then
+    /// episode, then pair. `skill` indexes `skills` then `memory` (current first).
     pub fn draw(
         &mut self,
         rng: &mut ChaCha8Rng,
         skills: &[&SkillData],
+        memory: &[&SkillData],
         b: usize,
         augment: bool,
         enc: &TextEncoder,
     ) -> Result<Vec<Sample>> {
-        (0..b)
-            .map(|_| {
-                let s = rng.random_range(0..skills.len());
-                self.sample(rng, skills[s], s, augment, enc)
-            })
-            .collect()
+        let from_memory = if memory.is_empty() { 0 } else { b / 2 };
+        let mut out = Vec::with_capacity(b);
+        for _ in 0..b - from_memory {
+            let s = rng.random_range(0..skills.len());
+            out.push(self.sample(rng, skills[s], s, augment, enc)?);
+        }
+        for _ in 0..from_memory {
+            let s = rng.random_range(0..memory.len());
+            let mut x = self.sample(rng, memory[s], skills.len() + s, augment, enc)?;
+            x.memory = true;
+            out.push(x);
+        }
+        Ok(out)
     }
 }
 

@@ -14,11 +14,17 @@
 use super::checkpoint::{self, State};
 use super::data::{load_skill, to_batch, Batcher, SkillData};
 use super::lamb::{Lamb, LambConfig};
-use crate::config::setting::{Method, Routing, Schedule, Setting};
+use crate::config::setting::{Routing, Schedule, Setting};
+use crate::config::SimConfig;
+use crate::data::memory::{EpisodeRef, RandomSelection, ReplayMemory};
+use crate::eval::metrics::Matrix;
+use crate::eval::report::{Compute, Results, RESULTS_FORMAT};
+use crate::eval::SkillEval;
 use crate::lang::TextEncoder;
-use crate::model::perceiver::{q_loss_parts, Group};
+use crate::model::perceiver::q_loss_parts;
 use crate::model::policy::Policy;
 use crate::model::sep::Codes;
+use crate::strategy::{for_method, LossInput, Strategy};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use std::collections::BTreeMap;
@@ -35,6 +41,9 @@ pub struct RunOptions {
     /// Stop (as if killed) after this many iterations in this process: for tests of resume.
     pub stop_after: Option<u64>,
     pub progress: bool,
+    pub sim: SimConfig,
+    /// Closed-loop evaluation after every stage (off only for tests of the loop itself).
+    pub evaluate: bool,
 }
 
 /// What a finished (or stopped) run reports.
@@ -64,6 +73,8 @@ struct LogLine {
     rot: f64,
     grip: f64,
     coll: f64,
+    /// The strategy's extra loss (SRD for NBAgent), already weighted.
+    extra: f64,
     lr: f64,
     grad_norm: f64,
     it_s: f64,
@@ -80,9 +91,12 @@ pub fn batch_grads(
     samples: Vec<super::data::Sample>,
     codes: Option<&[usize]>,
     workers: usize,
-) -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 4])> {
+    strategy: &dyn Strategy,
+    teacher: Option<&Policy>,
+) -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
     let cfg = &policy.cfg;
     let b = samples.len();
+    let memory_in_batch = samples.iter().filter(|s| s.memory).count();
     let w = workers.clamp(1, b.max(1));
     let dev = Device::Cpu;
     // contiguous chunks, sizes differing by at most one
@@ -95,18 +109,38 @@ pub fn batch_grads(
         chunks.push((part, codes.map(|c| c[start..start + n].to_vec())));
         start += n;
     }
-    let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 4])> {
+    let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
         let share = part.len() as f64 / b as f64;
+        let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
         let batch = to_batch(part, cfg.grid, cfg.lang_len, &dev)?;
         let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
         let out = policy.model.forward(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref())?;
         let parts = q_loss_parts(&out, &batch.targets)?;
-        let loss = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
+        let mut loss = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
+        // the teacher only where the strategy's loss will read it (memory samples present)
+        let t_out = match teacher {
+            Some(t) if memory.iter().any(|&m| m) => {
+                Some(t.model.forward(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref())?)
+            }
+            _ => None,
+        };
+        let extra = strategy.extra_loss(&LossInput {
+            student: &out,
+            teacher: t_out.as_ref(),
+            memory: &memory,
+            memory_in_batch,
+        })?;
+        let mut extra_v = 0.0;
+        if let Some(e) = extra {
+            extra_v = e.to_scalar::<f32>()? as f64;
+            loss = (loss + e)?;
+        }
         let grads = opt.collect(&loss.backward()?);
-        let mut p = [0f64; 4];
+        let mut p = [0f64; 5];
         for (v, t) in p.iter_mut().zip(&parts) {
             *v = t.to_scalar::<f32>()? as f64 * share;
         }
+        p[4] = extra_v;
         Ok((grads, p))
     };
     let results: Vec<Result<_>> = if w == 1 {
@@ -117,7 +151,7 @@ pub fn batch_grads(
             hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked")))).collect()
         })
     };
-    let mut total: Option<(Vec<Option<candle_core::Tensor>>, [f64; 4])> = None;
+    let mut total: Option<(Vec<Option<candle_core::Tensor>>, [f64; 5])> = None;
     for r in results {
         let (g, p) = r?;
         total = Some(match total {
@@ -153,39 +187,23 @@ pub fn lr_at(base: f64, schedule: Schedule, warmup: u64, it: u64, total: u64) ->
     base * warm * decay
 }
 
-/// Does the method use SEP?
-pub fn uses_sep(m: Method) -> bool {
-    match m {
-        Method::Joint => false,
-    }
-}
-
-/// Which variables train in `stage`: everything in the first stage; with SEP in later stages, the
-/// skill-shared I/O layers and the slots this stage opened (the latent trunk and earlier skills'
-/// slots are frozen, as the paper's SEP trains only skill-specific latents and LoRA on top of
-/// the shared backbone).
-pub fn trainable(name: &str, stage: usize, sep: bool, bank: Option<&crate::model::sep::SkillBank>) -> bool {
-    match Group::of(name) {
-        Group::Slot(h) => bank.is_some_and(|b| b.opened.get(h).is_some_and(|&s| s == stage)),
-        Group::Trunk if sep && stage > 0 => false,
-        _ => true,
-    }
-}
-
-fn rebuild_optimizer(policy: &Policy, stage: usize, lamb: LambConfig) -> Result<Lamb> {
-    let sep = policy.bank.is_some();
-    let bank = policy.bank.clone();
-    Ok(Lamb::new(&policy.map, lamb, &|n| trainable(n, stage, sep, bank.as_ref()))?)
-}
-
-/// Open slots for every instruction of the stage's demos before training, in a fixed order, so
-/// the optimiser knows from its first step which slots it trains (Algorithm 2 run over the stage's
-/// instructions; during training the bank keeps updating by Eq. 12 per sample).
-fn open_slots(policy: &mut Policy, data: &[&SkillData], enc: &TextEncoder, stage: usize) -> Result<()> {
+/// Open slots for the instructions of a stage's demos before training, in a fixed order, so the
+/// optimiser knows from its first step which slots it trains (Algorithm 2 over the stage's
+/// instructions; during training the bank keeps updating by Eq. 12 per sample). Records which
+/// skill opened each slot.
+fn open_slots(
+    policy: &mut Policy,
+    data: &[&SkillData],
+    enc: &TextEncoder,
+    stage: usize,
+    owners: &mut Vec<String>,
+) -> Result<()> {
     let Some(bank) = policy.bank.as_mut() else { return Ok(()) };
     for sd in data {
         for ep in &sd.episodes {
-            bank.learn(&enc.encode(&ep.instruction)?.sentence, stage);
+            if bank.learn(&enc.encode(&ep.instruction)?.sentence, stage).opened {
+                owners.push(sd.skill.clone());
+            }
         }
     }
     Ok(())
@@ -210,12 +228,177 @@ fn truncate_log(path: &Path, stage: usize, iter: u64) -> Result<()> {
     Ok(())
 }
 
-/// Train every stage of `setting` (or continue a killed run with `resume`).
+/// The replay memory after stages `0..m`: `per_skill` episodes of every skill learned so far,
+/// chosen by the seeded rule from its training episodes (deterministic, so a resumed run
+/// rebuilds the same memory).
+fn memory_after(setting: &Setting, m: usize, cache: &BTreeMap<String, SkillData>) -> Result<Option<ReplayMemory>> {
+    if setting.memory == 0 || m == 0 {
+        return Ok(None);
+    }
+    let rule = RandomSelection { seed: setting.seed };
+    let mut mem = ReplayMemory::new(setting.memory, &rule)?;
+    for st in &setting.stages[..m] {
+        for sk in &st.skills {
+            let cands: Vec<EpisodeRef> = cache[sk]
+                .episodes
+                .iter()
+                .map(|e| EpisodeRef { file: e.file.clone(), variation: e.variation, seed: e.seed })
+                .collect();
+            mem.add_skill(sk, &cands, &rule);
+        }
+    }
+    Ok(Some(mem))
+}
+
+/// The memory's episodes as training data, per skill in the order they were learned.
+fn memory_data(mem: &ReplayMemory, cache: &BTreeMap<String, SkillData>) -> Vec<SkillData> {
+    mem.order
+        .iter()
+        .map(|sk| {
+            let keep: Vec<&PathBuf> = mem.skills[sk].iter().map(|r| &r.file).collect();
+            SkillData {
+                skill: sk.clone(),
+                episodes: cache[sk].episodes.iter().filter(|e| keep.contains(&&e.file)).cloned().collect(),
+            }
+        })
+        .collect()
+}
+
+fn stage_dir(root: &Path, stage: usize, iterations: u64) -> PathBuf {
+    root.join("checkpoints").join(checkpoint::dir_name(stage, iterations))
+}
+
+/// Evaluate `skills` in closed loop after `stage`.
+fn evaluate_stage(
+    policy: &Policy,
+    enc: &TextEncoder,
+    setting: &Setting,
+    opts: &RunOptions,
+    stage: usize,
+    owners: &[String],
+) -> Result<Vec<SkillEval>> {
+    let all = setting.skills_in_order();
+    let seen: Vec<String> = setting.stages[..=stage].iter().flat_map(|s| s.skills.clone()).collect();
+    let skills = if setting.eval.all_skills { all.clone() } else { seen };
+    let mut out = Vec::new();
+    for sk in &skills {
+        let oracle = owners.iter().position(|o| o == sk);
+        let t0 = Instant::now();
+        let r = crate::eval::evaluate_skill(
+            policy,
+            enc,
+            &opts.sim,
+            sk,
+            setting.eval.episodes,
+            setting.eval.max_actions,
+            opts.threads,
+            setting.routing,
+            oracle,
+        )?;
+        eprintln!("  eval after stage {}: {sk}: {:.1}% ({:.1} s)", stage + 1, r.success, t0.elapsed().as_secs_f64());
+        out.push(r);
+    }
+    Ok(out)
+}
+
+/// The success matrix of the evaluations so far, over every skill of the setting.
+pub fn matrix_of(setting: &Setting, evals: &[Vec<SkillEval>]) -> Matrix {
+    let skills = setting.skills_in_order();
+    let stage_of: Vec<usize> =
+        skills.iter().map(|sk| setting.stages.iter().position(|st| st.skills.contains(sk)).unwrap_or(0)).collect();
+    let rows = evals
+        .iter()
+        .map(|row| {
+            skills.iter().map(|sk| row.iter().find(|e| &e.skill == sk).map_or(f64::NAN, |e| e.success)).collect()
+        })
+        .collect();
+    Matrix { skills, stage_of, rows }
+}
+
+fn dir_bytes(dir: &Path) -> u64 {
+    std::fs::metadata(dir.join("model.safetensors")).map(|m| m.len()).unwrap_or(0)
+}
+
+/// Write results.json and the reports for the stages done so far.
+fn write_results(
+    setting: &Setting,
+    root: &Path,
+    evals: &[Vec<SkillEval>],
+    summaries: &[StageSummary],
+    owners: &[String],
+    sep: bool,
+    eval_seconds: f64,
+) -> Result<()> {
+    if evals.is_empty() {
+        return Ok(());
+    }
+    let matrix = matrix_of(setting, evals);
+    // a partial run: metrics over the stages done
+    let metrics = Matrix {
+        skills: matrix.skills.clone(),
+        stage_of: matrix.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(),
+        rows: matrix.rows.clone(),
+    };
+    let metrics = match metrics.metrics() {
+        Ok(m) => m,
+        Err(e) => {
+            eprintln!("no metrics yet: {e}");
+            return Ok(());
+        }
+    };
+    let iters: u64 = summaries.iter().map(|s| s.iterations).sum();
+    let secs: f64 = summaries.iter().map(|s| s.seconds).sum();
+    let last_dir = summaries.last().map(|s| stage_dir(root, s.stage, s.iterations));
+    let m = evals.len();
+    // the replay memory the last stage trained with (episode files it keeps)
+    let mem_bytes = ReplayMemory::load(&root.join("memory.json"))
+        .map(|mm| mm.episodes().map(|(_, r)| std::fs::metadata(&r.file).map(|x| x.len()).unwrap_or(0)).sum())
+        .unwrap_or(0);
+    let routing_accuracy = sep.then(|| {
+        let mut hit = 0usize;
+        let mut n = 0usize;
+        let last = &evals[m - 1];
+        let seen: Vec<String> = setting.stages[..m].iter().flat_map(|s| s.skills.clone()).collect();
+        for e in last.iter().filter(|e| seen.contains(&e.skill)) {
+            for o in &e.episodes {
+                n += 1;
+                if o.slot.and_then(|h| owners.get(h)).is_some_and(|own| own == &e.skill) {
+                    hit += 1;
+                }
+            }
+        }
+        100.0 * hit as f64 / n.max(1) as f64
+    });
+    let r = Results {
+        format: RESULTS_FORMAT.into(),
+        setting: setting.name.clone(),
+        method: setting.method.name().into(),
+        seed: setting.seed,
+        matrix,
+        metrics,
+        evals: evals.to_vec(),
+        compute: Compute {
+            total_params: summaries.first().map_or(0, |s| s.total_params),
+            trainable_params: summaries.iter().map(|s| s.trainable_params).collect(),
+            seconds_per_100_iterations: if iters > 0 { 100.0 * secs / iters as f64 } else { 0.0 },
+            train_seconds: secs,
+            eval_seconds,
+            checkpoint_bytes: last_dir.map(|d| dir_bytes(&d)).unwrap_or(0),
+            memory_bytes: mem_bytes,
+        },
+        routing_accuracy,
+    };
+    r.write(root)
+}
+
+/// Train every stage of `setting` (or continue a killed run with `resume`), evaluating after
+/// each stage.
 pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     let cfg = setting.model_config()?;
     if cfg.lang_dim != crate::lang::DIM {
         bail!("model lang_dim = {} but the text encoder gives {} features", cfg.lang_dim, crate::lang::DIM);
     }
+    let strategy = for_method(setting);
     let root = &opts.run_dir;
     let setting_json = serde_json::to_string_pretty(setting)?;
     let latest = checkpoint::latest(root)?;
@@ -235,12 +418,11 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         crate::util::write_atomic(&root.join("setting.json"), setting_json.as_bytes())?;
     }
     let enc = TextEncoder::load(&opts.cache, cfg.lang_len)?;
-    let sep = uses_sep(setting.method);
+    let sep = strategy.sep();
     let mut policy = Policy::new(&cfg, sep, setting.seed)?;
     let lamb_cfg = LambConfig { lr: setting.train.lr, ..LambConfig::default() };
     let log_path = root.join("train_log.jsonl");
 
-    // where to start
     let mut state = State {
         format: checkpoint::FORMAT.into(),
         setting: setting.name.clone(),
@@ -258,12 +440,17 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     };
     let mut resumed_opt: Option<PathBuf> = None;
     let mut summaries: Vec<StageSummary> = Vec::new();
+    let mut evals: Vec<Vec<SkillEval>> = Vec::new();
+    let mut owners: Vec<String> = Vec::new();
+    let mut eval_seconds = 0.0;
     if opts.resume {
         if let Some(dir) = &latest {
             state = checkpoint::load_policy(dir, &mut policy)?;
-            if let Some(s) = state.extra.get("stages") {
-                summaries = serde_json::from_value(s.clone()).unwrap_or_default();
-            }
+            let get = |k: &str| state.extra.get(k).cloned().unwrap_or(serde_json::Value::Null);
+            summaries = serde_json::from_value(get("stages")).unwrap_or_default();
+            evals = serde_json::from_value(get("evals")).unwrap_or_default();
+            owners = serde_json::from_value(get("owners")).unwrap_or_default();
+            eval_seconds = get("eval_seconds").as_f64().unwrap_or(0.0);
             truncate_log(&log_path, state.stage, state.iteration)?;
             if state.stage_done {
                 state.stage += 1;
@@ -272,12 +459,14 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             } else {
                 resumed_opt = Some(dir.clone());
             }
-            eprintln!("resuming {} at stage {} iteration {}", root.display(), state.stage, state.iteration);
+            eprintln!("resuming {} at stage {} iteration {}", root.display(), state.stage + 1, state.iteration);
         }
     } else {
         truncate_log(&log_path, 0, 0)?;
     }
 
+    let dev = Device::Cpu;
+    let _ = &dev;
     let mut cache: BTreeMap<String, SkillData> = BTreeMap::new();
     let mut batcher = Batcher::new(cfg.grid)?;
     let mut done_this_process = 0u64;
@@ -285,38 +474,55 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     while state.stage < setting.stages.len() {
         let m = state.stage;
         let st = &setting.stages[m];
-        for sk in &st.skills {
+        let needed: Vec<String> = setting.stages[..=m].iter().flat_map(|s| s.skills.clone()).collect();
+        for sk in &needed {
             if !cache.contains_key(sk) {
                 cache.insert(sk.clone(), load_skill(&opts.data, sk, setting.episodes, opts.threads)?);
             }
         }
-        let data: Vec<&SkillData> = st.skills.iter().map(|s| &cache[s]).collect();
-        if state.iteration == 0 {
-            open_slots(&mut policy, &data, &enc, m)?;
+        let mem = if strategy.replay() { memory_after(setting, m, &cache)? } else { None };
+        let mem_data = mem.as_ref().map(|mm| memory_data(mm, &cache)).unwrap_or_default();
+        if let Some(mm) = &mem {
+            mm.save(&root.join("memory.json"))?;
         }
-        let mut opt = rebuild_optimizer(&policy, m, lamb_cfg)?;
+        let data: Vec<&SkillData> = st.skills.iter().map(|s| &cache[s]).collect();
+        let mem_refs: Vec<&SkillData> = mem_data.iter().collect();
+        // the teacher: the previous stage's final weights, frozen
+        let teacher = if strategy.teacher() && m > 0 {
+            let mut tp = Policy::new(&cfg, sep, 0)?;
+            checkpoint::load_policy(&stage_dir(root, m - 1, setting.stages[m - 1].iterations), &mut tp)?;
+            Some(tp)
+        } else {
+            None
+        };
+        if state.iteration == 0 && !state.stage_done {
+            open_slots(&mut policy, &data, &enc, m, &mut owners)?;
+        }
+        let bank = policy.bank.clone();
+        let mut opt = Lamb::new(&policy.map, lamb_cfg, &|n| strategy.trainable(n, m, bank.as_ref()))?;
         if let Some(dir) = resumed_opt.take() {
             checkpoint::load_optimizer(&dir, &mut opt, &state)?;
         }
         let trainable_params = opt.trainable();
         let total_params = policy.total_params();
         eprintln!(
-            "stage {}/{}: {} skill(s), {} iterations, {} of {} parameters train",
+            "stage {}/{} ({}): {} skill(s) {:?}, {} iterations, memory of {} skill(s), {} of {} parameters train",
             m + 1,
             setting.stages.len(),
+            strategy.name(),
             st.skills.len(),
+            st.skills,
             st.iterations,
+            mem_refs.len(),
             trainable_params,
             total_params
         );
-        let bar = if opts.progress {
+        let bar = if opts.progress && state.iteration < st.iterations {
             let b = indicatif::ProgressBar::new(st.iterations);
             b.set_style(
-                indicatif::ProgressStyle::with_template(
-                    "{prefix} [{bar:30}] {pos}/{len} {msg} {per_sec} eta {eta}",
-                )
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-                .progress_chars("=> "),
+                indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} {per_sec} eta {eta}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
             );
             b.set_prefix(format!("stage {}", m + 1));
             b.set_position(state.iteration);
@@ -328,11 +534,15 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         let mut window = Instant::now();
         let mut window_iters = 0u64;
         let mut last_loss = f64::NAN;
+        let _ = last_loss;
         let mut log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
             .open(&log_path)
             .with_context(|| format!("cannot open {}", log_path.display()))?;
+        let save_extra = |summaries: &Vec<StageSummary>, evals: &Vec<Vec<SkillEval>>, owners: &Vec<String>, es: f64| {
+            serde_json::json!({ "stages": summaries, "evals": evals, "owners": owners, "eval_seconds": es })
+        };
         while state.iteration < st.iterations {
             if opts.stop_after.is_some_and(|n| done_this_process >= n) {
                 bar.abandon();
@@ -340,23 +550,41 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             }
             let it = state.iteration;
             let mut rng = crate::util::rng_for(setting.seed, &format!("batch/{m}/{it}"));
-            let samples = batcher.draw(&mut rng, &data, t.batch, t.augment, &enc)?;
+            let samples = batcher.draw(&mut rng, &data, &mem_refs, t.batch, t.augment, &enc)?;
             let codes: Option<Vec<usize>> = match policy.bank.as_mut() {
                 None => None,
                 Some(bank) => Some(match setting.routing {
-                    Routing::Bank => samples.iter().map(|s| bank.learn(&s.lang.sentence, m).code).collect(),
-                    Routing::Oracle => {
-                        let offset: usize = setting.stages[..m].iter().map(|s| s.skills.len()).sum();
-                        samples.iter().map(|s| offset + s.skill).collect()
-                    }
+                    Routing::Bank => samples
+                        .iter()
+                        .map(|s| {
+                            let r = bank.learn(&s.lang.sentence, m);
+                            if r.opened {
+                                let name = if s.skill < data.len() {
+                                    data[s.skill].skill.clone()
+                                } else {
+                                    mem_refs[s.skill - data.len()].skill.clone()
+                                };
+                                owners.push(name);
+                            }
+                            r.code
+                        })
+                        .collect(),
+                    Routing::Oracle => samples
+                        .iter()
+                        .map(|s| {
+                            let name =
+                                if s.skill < data.len() { &data[s.skill].skill } else { &mem_refs[s.skill - data.len()].skill };
+                            owners.iter().position(|o| o == name).unwrap_or(0)
+                        })
+                        .collect(),
                 }),
             };
-            let (grads, p) = batch_grads(&policy, &opt, samples, codes.as_deref(), opts.threads)?;
+            let (grads, p) = batch_grads(&policy, &opt, samples, codes.as_deref(), opts.threads, &*strategy, teacher.as_ref())?;
             let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
             let grad_norm = opt.step_with(&grads, lr, t.clip_norm)?;
             let loss_v = p.iter().sum::<f64>();
             if !loss_v.is_finite() {
-                bail!("stage {m} iteration {it}: the loss is {loss_v}");
+                bail!("stage {} iteration {it}: the loss is {loss_v}", m + 1);
             }
             last_loss = loss_v;
             state.iteration += 1;
@@ -372,6 +600,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                     rot: p[1],
                     grip: p[2],
                     coll: p[3],
+                    extra: p[4],
                     lr,
                     grad_norm,
                     it_s,
@@ -383,33 +612,41 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             }
             bar.set_position(state.iteration);
             let at_end = state.iteration == st.iterations;
-            if state.iteration % t.checkpoint_every == 0 && !at_end {
+            if state.iteration % t.checkpoint_every == 0 || at_end {
+                if at_end {
+                    let seconds = stage_start.elapsed().as_secs_f64();
+                    summaries.push(StageSummary {
+                        stage: m,
+                        skills: st.skills.clone(),
+                        iterations: st.iterations,
+                        trainable_params,
+                        total_params,
+                        seconds,
+                        final_loss: last_loss,
+                    });
+                }
                 state.optimizer_steps = opt.steps;
                 state.bank = policy.bank.clone();
-                state.train_seconds += stage_start.elapsed().as_secs_f64();
-                state.extra = serde_json::json!({ "stages": summaries });
+                state.extra = save_extra(&summaries, &evals, &owners, eval_seconds);
                 checkpoint::save(root, &policy, &opt, &state)?;
-                state.train_seconds -= stage_start.elapsed().as_secs_f64();
             }
         }
         bar.finish_and_clear();
-        let seconds = stage_start.elapsed().as_secs_f64();
-        state.train_seconds += seconds;
-        summaries.push(StageSummary {
-            stage: m,
-            skills: st.skills.clone(),
-            iterations: st.iterations,
-            trainable_params,
-            total_params,
-            seconds,
-            final_loss: last_loss,
-        });
-        state.optimizer_steps = opt.steps;
-        state.bank = policy.bank.clone();
+        // evaluation, then the stage is done
+        if opts.evaluate && evals.len() <= m {
+            let t0 = Instant::now();
+            let e = evaluate_stage(&policy, &enc, setting, opts, m, &owners)?;
+            eval_seconds += t0.elapsed().as_secs_f64();
+            evals.push(e);
+        }
         state.stage_done = true;
-        state.extra = serde_json::json!({ "stages": summaries });
-        let dir = checkpoint::save(root, &policy, &opt, &state)?;
-        eprintln!("stage {} done in {seconds:.1} s, loss {last_loss:.3}: {}", m + 1, dir.display());
+        state.extra = save_extra(&summaries, &evals, &owners, eval_seconds);
+        let dir = stage_dir(root, m, st.iterations);
+        checkpoint::update_state(&dir, &state)?;
+        write_results(setting, root, &evals, &summaries, &owners, sep, eval_seconds)?;
+        if let Some(s) = summaries.last() {
+            eprintln!("stage {} done: {:.1} s of training, loss {:.3}: {}", m + 1, s.seconds, s.final_loss, dir.display());
+        }
         state.stage += 1;
         state.iteration = 0;
         state.stage_done = false;

@@ -1,0 +1,18 @@
+//! Experience replay (Chaudhry et al. 2019): the memory keeps `memory` episodes of every old
+//! skill (random by seed); half of each batch is drawn from it, balanced over the old skills,
+//! half from the current skills. Every parameter trains; the loss is PerAct's over the whole batch.
+//! (Chaudhry concatenates a memory batch as large as the current one; we split one batch of the
+//! setting's size so that every method pays the same compute per iteration.)
+
+use super::Strategy;
+
+pub struct ExperienceReplay;
+
+impl Strategy for ExperienceReplay {
+    fn name(&self) -> &'static str {
+        "er"
+    }
+    fn replay(&self) -> bool {
+        true
+    }
+}
