@@ -2,6 +2,7 @@
 //! 2 bad input or an error).
 
 mod demos;
+mod eval;
 mod render;
 mod train;
 
@@ -22,6 +23,12 @@ pub enum Command {
     Demos(demos::DemosArgs),
     /// Train a setting's stages (e.g. `--setting kitchen-joint`), with checkpoints and --resume.
     Train(train::TrainArgs),
+    /// Re-evaluate a run (every stage) or one checkpoint in closed loop; optional GIFs.
+    Eval(eval::EvalArgs),
+    /// The paper's metrics (Base/Novel/All/Avg/For) of a success matrix CSV.
+    Metrics(eval::MetricsArgs),
+    /// The comparison table (methods x settings) and per-skill table over runs.
+    Report(eval::ReportArgs),
 }
 
 /// Parse the process arguments, run, and return the exit code.
@@ -54,5 +61,8 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Render(a) => render::run(a),
         Command::Demos(a) => demos::run(a),
         Command::Train(a) => train::run(a),
+        Command::Eval(a) => eval::run(a),
+        Command::Metrics(a) => eval::metrics(a),
+        Command::Report(a) => eval::report(a),
     }
 }

@@ -9,6 +9,11 @@ use std::path::{Path, PathBuf};
 pub const PRESETS: &[(&str, &str)] = &[
     ("kitchen-joint", include_str!("../../configs/settings/kitchen-joint.toml")),
     ("living-joint", include_str!("../../configs/settings/living-joint.toml")),
+    ("kitchen-5-5", include_str!("../../configs/settings/kitchen-5-5.toml")),
+    ("kitchen-5-1", include_str!("../../configs/settings/kitchen-5-1.toml")),
+    ("living-6-3", include_str!("../../configs/settings/living-6-3.toml")),
+    ("living-6-2", include_str!("../../configs/settings/living-6-2.toml")),
+    ("long-5-1x12", include_str!("../../configs/settings/long-5-1x12.toml")),
 ];
 
 /// The built-in model sizes, by name (`model = "cpu"`); a path to a TOML file also works.
@@ -395,6 +400,28 @@ mod tests {
         for (name, _) in MODELS {
             load_model(name).unwrap_or_else(|e| panic!("{name}: {e}"));
         }
+    }
+
+    #[test]
+    fn plans_expand_into_the_paper_stages_and_orders_permute() {
+        let s = Setting::load("kitchen-5-1").unwrap();
+        assert_eq!(s.stages.len(), 6);
+        assert_eq!(s.stages[0].skills.len(), 5);
+        assert_eq!(s.stages[0].iterations, s.base_iterations);
+        assert!(s.stages[1..].iter().all(|st| st.skills.len() == 1 && st.iterations == s.step_iterations));
+        assert_eq!(Setting::load("kitchen-5-5").unwrap().stages.len(), 2);
+        assert_eq!(Setting::load("living-6-3").unwrap().stages.len(), 3);
+        assert_eq!(Setting::load("living-6-2").unwrap().stages.len(), 4);
+        let long = Setting::load("long-5-1x12").unwrap();
+        assert_eq!((long.stages.len(), long.skills_in_order().len()), (12, 16));
+        let o2 = s.clone().with_order(2, Path::new("kitchen-5-1")).unwrap();
+        let (mut a, mut b) = (o2.skills_in_order(), s.skills_in_order());
+        assert_ne!(a, b);
+        a.sort();
+        b.sort();
+        assert_eq!(a, b);
+        let err = s.with_order(4, Path::new("kitchen-5-1")).unwrap_err().to_string();
+        assert!(err.contains("order"), "{err}");
     }
 
     #[test]

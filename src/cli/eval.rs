@@ -1,0 +1,203 @@
+//! `nbagent eval`: re-evaluate a saved run (every stage's final checkpoint, rebuilding its matrix
+//! and reports) or one checkpoint; `nbagent metrics`: the paper's metrics of a matrix a user
+//! brings; `nbagent report`: the comparison table over runs.
+
+use crate::config::setting::Setting;
+use crate::eval::metrics::{round1, Matrix};
+use crate::eval::report::{comparison, Results};
+use crate::lang::TextEncoder;
+use crate::model::policy::Policy;
+use crate::train::checkpoint;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// A run directory (`nbagent train --run`): re-evaluate every stage's final checkpoint.
+    #[arg(long)]
+    pub run: Option<PathBuf>,
+    /// One checkpoint directory (e.g. runs/x/checkpoints/stage2-iter0002000).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Skills to evaluate (default: every skill of the run's setting).
+    #[arg(long, value_delimiter = ',')]
+    pub skills: Vec<String>,
+    /// Test episodes per skill (default: the setting's).
+    #[arg(long)]
+    pub episodes: Option<usize>,
+    /// Write a GIF of each skill's first episode into this directory.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// Episodes evaluated side by side.
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+}
+
+fn run_setting(run: &Path) -> Result<Setting> {
+    let p = run.join("setting.json");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("{} is not a run directory (no setting.json)", run.display()))?;
+    serde_json::from_str(&text).with_context(|| format!("{}: not a setting", p.display()))
+}
+
+fn load_checkpoint(dir: &Path) -> Result<Policy> {
+    let st = checkpoint::read_state(dir)?;
+    let mut p = Policy::new(&st.model, st.sep, 0)?;
+    checkpoint::load_policy(dir, &mut p)?;
+    Ok(p)
+}
+
+pub fn run(a: EvalArgs) -> Result<i32> {
+    crate::util::set_compute_threads(a.threads);
+    let sim = crate::config::SimConfig::default_preset();
+    let cache = crate::lang::cache_dir(a.cache_dir.as_deref());
+    match (&a.run, &a.checkpoint) {
+        (Some(run), None) => {
+            let setting = run_setting(run)?;
+            let mut evals = Vec::new();
+            let mut owners: Vec<String> = Vec::new();
+            for (m, st) in setting.stages.iter().enumerate() {
+                let dir = run.join("checkpoints").join(checkpoint::dir_name(m, st.iterations));
+                if !dir.join("state.json").is_file() {
+                    break;
+                }
+                let policy = load_checkpoint(&dir)?;
+                let state = checkpoint::read_state(&dir)?;
+                owners = serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
+                let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
+                let skills = if a.skills.is_empty() { setting.skills_in_order() } else { a.skills.clone() };
+                let mut row = Vec::new();
+                for sk in &skills {
+                    let oracle = owners.iter().position(|o| o == sk);
+                    let r = crate::eval::evaluate_skill(
+                        &policy,
+                        &enc,
+                        &sim,
+                        sk,
+                        a.episodes.unwrap_or(setting.eval.episodes),
+                        setting.eval.max_actions,
+                        a.threads,
+                        setting.routing,
+                        oracle,
+                    )?;
+                    println!("stage {} {sk}: {:.1}%", m + 1, r.success);
+                    row.push(r);
+                }
+                evals.push(row);
+            }
+            if evals.is_empty() {
+                bail!("{}: no finished stage to evaluate", run.display());
+            }
+            let m = crate::train::run::matrix_of(&setting, &evals);
+            let out = run.join("reeval");
+            std::fs::create_dir_all(&out)?;
+            crate::util::write_atomic(&out.join("matrix.csv"), m.to_csv().as_bytes())?;
+            crate::util::write_atomic(&out.join("evals.json"), &serde_json::to_vec_pretty(&evals)?)?;
+            let _ = owners;
+            if let Ok(x) = (Matrix { stage_of: m.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(), ..m.clone() }).metrics() {
+                print_metrics(&x);
+            }
+            println!("written: {}", out.display());
+            Ok(0)
+        }
+        (None, Some(dir)) => {
+            let policy = load_checkpoint(dir)?;
+            let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
+            let state = checkpoint::read_state(dir)?;
+            let owners: Vec<String> =
+                serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
+            let skills = if a.skills.is_empty() {
+                let run = dir.parent().and_then(|p| p.parent()).context("checkpoint outside a run: give --skills")?;
+                run_setting(run)?.skills_in_order()
+            } else {
+                a.skills.clone()
+            };
+            let mut rows = Vec::new();
+            for sk in &skills {
+                crate::sim::tasks::lookup(sk)?;
+                let spec = crate::sim::tasks::lookup(sk)?;
+                let oracle = owners.iter().position(|o| o == sk);
+                let r = crate::eval::evaluate_skill(
+                    &policy,
+                    &enc,
+                    &sim,
+                    sk,
+                    a.episodes.unwrap_or(25),
+                    25,
+                    a.threads,
+                    crate::config::setting::Routing::Bank,
+                    oracle,
+                )?;
+                println!("{sk}: {:.1}% of {} episodes", r.success, r.episodes.len());
+                if let Some(gdir) = &a.gif {
+                    std::fs::create_dir_all(gdir)?;
+                    let mut frames = Vec::new();
+                    crate::eval::rollout(
+                        &policy,
+                        &enc,
+                        &sim,
+                        spec,
+                        0,
+                        25,
+                        crate::config::setting::Routing::Bank,
+                        oracle,
+                        Some(&mut frames),
+                    )?;
+                    let path = gdir.join(format!("{sk}.gif"));
+                    crate::viz::write_gif(&path, sim.cameras.width, sim.cameras.height, &frames, 400)?;
+                    println!("  gif: {}", path.display());
+                }
+                rows.push(r);
+            }
+            crate::util::write_atomic(&dir.join("eval.json"), &serde_json::to_vec_pretty(&rows)?)?;
+            Ok(0)
+        }
+        _ => bail!("give exactly one of --run DIR or --checkpoint DIR"),
+    }
+}
+
+fn print_metrics(x: &crate::eval::metrics::Metrics) {
+    let f = |v: Option<f64>| v.map(|v| format!("{:.1}", round1(v))).unwrap_or_else(|| "-".into());
+    println!("| Base | Novel | All | Avg | For |\n|---|---|---|---|---|");
+    println!("| {:.1} | {} | {:.1} | {} | {} |", round1(x.base), f(x.novel), round1(x.all), f(x.avg), f(x.forgetting));
+}
+
+#[derive(Args, Debug)]
+pub struct MetricsArgs {
+    /// CSV: a header of skill names (optionally led by `stage`), one row per stage, success in %.
+    #[arg(long)]
+    pub matrix: PathBuf,
+    /// Skills in the first (base) stage.
+    #[arg(long)]
+    pub base: usize,
+}
+
+pub fn metrics(a: MetricsArgs) -> Result<i32> {
+    let text = std::fs::read_to_string(&a.matrix).with_context(|| format!("cannot read {}", a.matrix.display()))?;
+    let m = Matrix::from_csv(&text, a.base, &a.matrix)?;
+    print_metrics(&m.metrics()?);
+    Ok(0)
+}
+
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// Run directories (each with results.json).
+    #[arg(long, num_args = 1.., required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Where to write report.md and report.csv.
+    #[arg(long, default_value = "runs/report")]
+    pub out: PathBuf,
+}
+
+pub fn report(a: ReportArgs) -> Result<i32> {
+    let runs: Vec<Results> = a.runs.iter().map(|r| Results::read(&r.join("results.json"))).collect::<Result<_>>()?;
+    let (md, csv) = comparison(&runs);
+    std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
+    crate::util::write_atomic(&a.out.join("report.md"), md.as_bytes())?;
+    crate::util::write_atomic(&a.out.join("report.csv"), csv.as_bytes())?;
+    print!("{md}");
+    println!("written: {}", a.out.display());
+    Ok(0)
+}
