@@ -141,7 +141,7 @@ fn bad_settings_exit_2_naming_the_problem() {
     // no demos recorded
     let good = dir.join("good.toml");
     std::fs::write(&good, SETTING).unwrap();
-    let o = nbagent(&["train", "--setting", good.to_str().unwrap(), "--data", "nowhere", "--run", "r"], dir);
+    let o = nbagent(&["train", "--setting", good.to_str().unwrap(), "--data", "nowhere", "--run", "r", "--no-record"], dir);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).contains("nbagent demos"), "{}", text(&o));
 }

@@ -47,6 +47,10 @@ pub struct TrainArgs {
     /// Skip the closed-loop evaluation after each stage.
     #[arg(long)]
     pub no_eval: bool,
+    /// Do not record missing demonstrations (by default `train` runs `nbagent demos` for every
+    /// skill whose training episodes are not all in --data).
+    #[arg(long)]
+    pub no_record: bool,
     /// Stop after this many iterations as if killed (to test --resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
@@ -84,6 +88,9 @@ pub fn run(a: TrainArgs) -> Result<i32> {
     let run_dir = a.run.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-{}-seed{}", setting.name, setting.method.name(), setting.seed))
     });
+    if !a.no_record {
+        record_missing(&setting, &a.data, a.threads)?;
+    }
     let opts = RunOptions {
         data: a.data.clone(),
         run_dir: run_dir.clone(),
@@ -111,4 +118,39 @@ pub fn run(a: TrainArgs) -> Result<i32> {
     }
     println!("{} {}", if summary.finished { "finished:" } else { "stopped:" }, run_dir.display());
     Ok(0)
+}
+
+/// Record the training demos of every skill of `setting` that has fewer than it needs.
+fn record_missing(setting: &Setting, data: &std::path::Path, threads: usize) -> Result<()> {
+    let mut by_suite: std::collections::BTreeMap<&'static str, Vec<String>> = Default::default();
+    for sk in setting.skills_in_order() {
+        if crate::train::data::episode_files(data, &sk, setting.episodes).is_err() {
+            by_suite.entry(crate::sim::tasks::lookup(&sk)?.suite.name()).or_default().push(sk);
+        }
+    }
+    for (suite, skills) in by_suite {
+        eprintln!("recording the missing demonstrations of {} ({suite})", skills.join(", "));
+        let args = [
+            "nbagent".to_string(),
+            "demos".into(),
+            "--suite".into(),
+            suite.into(),
+            "--skills".into(),
+            skills.join(","),
+            "--episodes".into(),
+            setting.episodes.to_string(),
+            "--split".into(),
+            "train".into(),
+            "--out".into(),
+            data.display().to_string(),
+            "--threads".into(),
+            threads.to_string(),
+        ];
+        let cli = <super::Cli as clap::Parser>::try_parse_from(args)?;
+        let code = super::run(cli)?;
+        if code != 0 {
+            anyhow::bail!("recording demonstrations of {} failed", skills.join(", "));
+        }
+    }
+    Ok(())
 }
