@@ -26,7 +26,8 @@ pub struct ModelConfig {
     pub lang_dim: usize,
     pub lang_len: usize,
     /// SEP: slots of the skill bank (N_b) and the LoRA rank (N_r). The paper gives neither
-    /// number; 32 slots hold every skill of the long setting with room for paraphrase slots.
+    /// number. With MiniLM at delta = 0.8 paraphrases open slots of their own (pick_up_cup's 20
+    /// colour variations opened 17 slots in a kitchen-5-1 run), so the presets have 128.
     #[serde(default = "default_bank_slots")]
     pub bank_slots: usize,
     #[serde(default = "default_lora_rank")]
