@@ -56,7 +56,9 @@ fn train_step(c: &mut Criterion) {
     for workers in [1usize, 2] {
         g.bench_function(format!("cpu_default_batch4_threads{workers}"), |b| {
             b.iter(|| {
-                let (grads, _) = batch_grads(&policy, &opt, batch.clone(), None, workers, &nbagent::strategy::joint::Joint, None).expect("step");
+                let (grads, _) =
+                    batch_grads(&policy, &opt, batch.clone(), None, workers, &nbagent::strategy::joint::Joint, None)
+                        .expect("step");
                 opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
             })
         });

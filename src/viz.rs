@@ -38,15 +38,17 @@ pub fn write_gif(path: &Path, width: usize, height: usize, frames: &[Vec<u8>], d
         enc.set_repeat(image::codecs::gif::Repeat::Infinite).map_err(err)?;
         for f in frames {
             let rgba: Vec<u8> = f.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
-            let buf = image::RgbaImage::from_raw(width as u32, height as u32, rgba)
-                .ok_or_else(|| err(image::ImageError::Parameter(image::error::ParameterError::from_kind(
+            let buf = image::RgbaImage::from_raw(width as u32, height as u32, rgba).ok_or_else(|| {
+                err(image::ImageError::Parameter(image::error::ParameterError::from_kind(
                     image::error::ParameterErrorKind::DimensionMismatch,
-                ))))?;
+                )))
+            })?;
             let frame = image::Frame::from_parts(buf, 0, 0, image::Delay::from_numer_denom_ms(delay_ms, 1));
             enc.encode_frame(frame).map_err(err)?;
         }
     }
-    crate::util::write_atomic(path, &bytes).map_err(|source| VizError::Write { path: path.display().to_string(), source })
+    crate::util::write_atomic(path, &bytes)
+        .map_err(|source| VizError::Write { path: path.display().to_string(), source })
 }
 
 /// Turbo-like colour map of t in [0, 1] (near = dark blue, far = dark red).

@@ -47,16 +47,29 @@ fn demos_stages_eval_and_report() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path();
     ok(nbagent(
-        &["demos", "--suite", "kitchen", "--skills", "pick_up_cup,open_grill,turn_tap,close_microwave", "--episodes", "2", "--out", "data"],
+        &[
+            "demos",
+            "--suite",
+            "kitchen",
+            "--skills",
+            "pick_up_cup,open_grill,turn_tap,close_microwave",
+            "--episodes",
+            "2",
+            "--out",
+            "data",
+        ],
         dir,
     ));
     std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
     for method in ["nbagent", "er"] {
         let run = format!("runs/{method}");
-        let out = ok(nbagent(&["train", "--setting", "tiny.toml", "--method", method, "--run", &run, "--data", "data"], dir));
+        let out =
+            ok(nbagent(&["train", "--setting", "tiny.toml", "--method", method, "--run", &run, "--data", "data"], dir));
         assert!(out.contains("finished"), "{out}");
         let r = dir.join(&run);
-        for f in ["results.json", "matrix.csv", "metrics.md", "matrix.png", "stages.png", "memory.json", "train_log.jsonl"] {
+        for f in
+            ["results.json", "matrix.csv", "metrics.md", "matrix.png", "stages.png", "memory.json", "train_log.jsonl"]
+        {
             assert!(r.join(f).is_file(), "{method}: {f} missing");
         }
         let res: serde_json::Value = serde_json::from_slice(&std::fs::read(r.join("results.json")).unwrap()).unwrap();
@@ -124,7 +137,20 @@ fn demos_stages_eval_and_report() {
     assert_eq!(&gif[..3], b"GIF");
     // task order 2 trains the other skills first
     let out = ok(nbagent(
-        &["train", "--setting", "tiny.toml", "--order", "2", "--method", "ft", "--run", "runs/ft2", "--data", "data", "--no-eval"],
+        &[
+            "train",
+            "--setting",
+            "tiny.toml",
+            "--order",
+            "2",
+            "--method",
+            "ft",
+            "--run",
+            "runs/ft2",
+            "--data",
+            "data",
+            "--no-eval",
+        ],
         dir,
     ));
     assert!(out.contains("[\"turn_tap\", \"close_microwave\"]"), "{out}");

@@ -41,7 +41,17 @@ iterations = 7
 fn setup(dir: &Path) -> PathBuf {
     let data = dir.join("data");
     let o = nbagent(
-        &["demos", "--suite", "kitchen", "--skills", "pick_up_cup,open_grill", "--episodes", "2", "--out", data.to_str().unwrap()],
+        &[
+            "demos",
+            "--suite",
+            "kitchen",
+            "--skills",
+            "pick_up_cup,open_grill",
+            "--episodes",
+            "2",
+            "--out",
+            data.to_str().unwrap(),
+        ],
         dir,
     );
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
@@ -51,7 +61,8 @@ fn setup(dir: &Path) -> PathBuf {
 }
 
 fn train(dir: &Path, setting: &Path, run: &str, extra: &[&str]) -> Output {
-    let mut args = vec!["train", "--setting", setting.to_str().unwrap(), "--run", run, "--data", "data", "--threads", "2"];
+    let mut args =
+        vec!["train", "--setting", setting.to_str().unwrap(), "--run", run, "--data", "data", "--threads", "2"];
     args.extend_from_slice(extra);
     nbagent(&args, dir)
 }
@@ -80,7 +91,8 @@ fn a_killed_run_resumes_to_the_same_bits() {
     assert!(text(&o).contains("resuming"), "{}", text(&o));
 
     assert_eq!(final_weights(dir, "straight"), final_weights(dir, "killed"), "resumed weights differ");
-    let opt = |r: &str| std::fs::read(dir.join(r).join("checkpoints/stage0-iter0000007/optimizer.safetensors")).unwrap();
+    let opt =
+        |r: &str| std::fs::read(dir.join(r).join("checkpoints/stage0-iter0000007/optimizer.safetensors")).unwrap();
     assert_eq!(opt("straight"), opt("killed"));
     // the log has one line per iteration, and the same losses
     let losses = |r: &str| -> Vec<(u64, f64)> {
@@ -141,7 +153,8 @@ fn bad_settings_exit_2_naming_the_problem() {
     // no demos recorded
     let good = dir.join("good.toml");
     std::fs::write(&good, SETTING).unwrap();
-    let o = nbagent(&["train", "--setting", good.to_str().unwrap(), "--data", "nowhere", "--run", "r", "--no-record"], dir);
+    let o =
+        nbagent(&["train", "--setting", good.to_str().unwrap(), "--data", "nowhere", "--run", "r", "--no-record"], dir);
     assert_eq!(o.status.code(), Some(2));
     assert!(text(&o).contains("nbagent demos"), "{}", text(&o));
 }

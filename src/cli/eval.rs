@@ -38,7 +38,8 @@ pub struct EvalArgs {
 
 fn run_setting(run: &Path) -> Result<Setting> {
     let p = run.join("setting.json");
-    let text = std::fs::read_to_string(&p).with_context(|| format!("{} is not a run directory (no setting.json)", run.display()))?;
+    let text = std::fs::read_to_string(&p)
+        .with_context(|| format!("{} is not a run directory (no setting.json)", run.display()))?;
     serde_json::from_str(&text).with_context(|| format!("{}: not a setting", p.display()))
 }
 
@@ -65,7 +66,8 @@ pub fn run(a: EvalArgs) -> Result<i32> {
                 }
                 let policy = load_checkpoint(&dir)?;
                 let state = checkpoint::read_state(&dir)?;
-                owners = serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
+                owners =
+                    serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
                 let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
                 let skills = if a.skills.is_empty() { setting.skills_in_order() } else { a.skills.clone() };
                 let mut row = Vec::new();
@@ -96,7 +98,10 @@ pub fn run(a: EvalArgs) -> Result<i32> {
             crate::util::write_atomic(&out.join("matrix.csv"), m.to_csv().as_bytes())?;
             crate::util::write_atomic(&out.join("evals.json"), &serde_json::to_vec_pretty(&evals)?)?;
             let _ = owners;
-            if let Ok(x) = (Matrix { stage_of: m.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(), ..m.clone() }).metrics() {
+            if let Ok(x) =
+                (Matrix { stage_of: m.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(), ..m.clone() })
+                    .metrics()
+            {
                 print_metrics(&x);
             }
             println!("written: {}", out.display());

@@ -66,7 +66,9 @@ pub fn run(a: TrainArgs) -> Result<i32> {
         setting.method = crate::config::setting::Method::parse(m)
             .ok_or_else(|| anyhow::anyhow!("--method {m:?}: one of joint, ft, er, nbagent"))?;
         if setting.method == crate::config::setting::Method::Joint && setting.stages.len() != 1 {
-            anyhow::bail!("--method joint: joint training is one stage; use a joint setting (kitchen-joint, living-joint)");
+            anyhow::bail!(
+                "--method joint: joint training is one stage; use a joint setting (kitchen-joint, living-joint)"
+            );
         }
     }
     if let Some(n) = a.eval_episodes {

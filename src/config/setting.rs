@@ -237,7 +237,10 @@ impl Setting {
             let names: Vec<&str> = PRESETS.iter().map(|p| p.0).collect();
             return Err(ConfigError::Parse {
                 path: path.to_path_buf(),
-                message: format!("no setting named {name_or_path:?}: built-in ones are {}, or give a path", names.join(", ")),
+                message: format!(
+                    "no setting named {name_or_path:?}: built-in ones are {}, or give a path",
+                    names.join(", ")
+                ),
             });
         }
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read { path: path.into(), source })?;
@@ -297,7 +300,11 @@ impl Setting {
         }
         let rest = skills.len() - self.base;
         if rest > 0 && (self.step == 0 || rest % self.step != 0) {
-            return Err(src.invalid("step", self.step, &format!("a divisor of the {rest} skills after the base stage")));
+            return Err(src.invalid(
+                "step",
+                self.step,
+                &format!("a divisor of the {rest} skills after the base stage"),
+            ));
         }
         self.stages.push(Stage { skills: skills[..self.base].to_vec(), iterations: self.base_iterations });
         for chunk in skills[self.base..].chunks(self.step.max(1)) {
@@ -430,7 +437,8 @@ mod tests {
         let o = Path::new("x.toml");
         let err = Setting::from_toml(&base.replace("seed = 0", "seed = 0\nsede = 1"), o).unwrap_err().to_string();
         assert!(err.contains("sede"), "{err}");
-        let err = Setting::from_toml(&base.replace("\"close_microwave\"", "\"close_microwav\""), o).unwrap_err().to_string();
+        let err =
+            Setting::from_toml(&base.replace("\"close_microwave\"", "\"close_microwav\""), o).unwrap_err().to_string();
         assert!(err.contains("close_microwav") && err.contains("stages[0].skills"), "{err}");
         let err = Setting::from_toml(&base.replace("model = \"cpu\"", "model = \"huge\""), o).unwrap_err().to_string();
         assert!(err.contains("huge") && err.contains("tiny, cpu, paper"), "{err}");

@@ -113,7 +113,8 @@ impl Matrix {
     pub fn to_csv(&self) -> String {
         let mut s = format!("stage,{}\n", self.skills.join(","));
         for (m, r) in self.rows.iter().enumerate() {
-            let cells: Vec<String> = r.iter().map(|v| if v.is_finite() { format!("{v:.1}") } else { String::new() }).collect();
+            let cells: Vec<String> =
+                r.iter().map(|v| if v.is_finite() { format!("{v:.1}") } else { String::new() }).collect();
             s.push_str(&format!("{},{}\n", m + 1, cells.join(",")));
         }
         s
@@ -146,7 +147,8 @@ impl Matrix {
                     if c.is_empty() {
                         Ok(f64::NAN)
                     } else {
-                        c.parse::<f64>().with_context(|| format!("{}: line {}: {c:?} is not a number", origin.display(), ln + 2))
+                        c.parse::<f64>()
+                            .with_context(|| format!("{}: line {}: {c:?} is not a number", origin.display(), ln + 2))
                     }
                 })
                 .collect::<Result<Vec<f64>>>()?;

@@ -173,9 +173,5 @@ pub fn evaluate_skill(
     });
     let episodes: Vec<EpisodeOutcome> = outs.into_iter().collect::<Result<_>>()?;
     let ok = episodes.iter().filter(|o| o.success).count();
-    Ok(SkillEval {
-        skill: skill.to_string(),
-        success: 100.0 * ok as f64 / episodes.len().max(1) as f64,
-        episodes,
-    })
+    Ok(SkillEval { skill: skill.to_string(), success: 100.0 * ok as f64 / episodes.len().max(1) as f64, episodes })
 }

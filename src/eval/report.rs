@@ -44,7 +44,8 @@ pub struct Results {
 impl Results {
     pub fn read(path: &Path) -> Result<Results> {
         let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-        let r: Results = serde_json::from_slice(&bytes).with_context(|| format!("{}: not a results file", path.display()))?;
+        let r: Results =
+            serde_json::from_slice(&bytes).with_context(|| format!("{}: not a results file", path.display()))?;
         if r.format != RESULTS_FORMAT {
             anyhow::bail!("{}: format {:?}, expected {RESULTS_FORMAT:?}", path.display(), r.format);
         }
@@ -154,8 +155,7 @@ pub fn stage_plot(x: &Metrics, path: &Path) -> Result<()> {
         (x.forgetting_per_stage.clone(), [200, 40, 40]),
     ];
     for (vals, c) in series {
-        let pts: Vec<(usize, usize)> =
-            vals.iter().enumerate().filter_map(|(m, v)| v.map(|v| (xs(m), ys(v)))).collect();
+        let pts: Vec<(usize, usize)> = vals.iter().enumerate().filter_map(|(m, v)| v.map(|v| (xs(m), ys(v)))).collect();
         for p in &pts {
             for dx in 0..5 {
                 for dy in 0..5 {

@@ -6,7 +6,9 @@
 //! on the thread count, so the bits do not either. Gradients are checked against finite
 //! differences in `layers.rs`.
 
-use candle_core::{backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor};
+use candle_core::{
+    backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
+};
 use rayon::prelude::*;
 
 /// Rows at or above this many elements in all are split across threads.
@@ -33,8 +35,7 @@ pub fn exp_f32(x: f32) -> f32 {
     let r = x - n * LN2_HI - n * LN2_LO;
     // n as an integer from t's bit pattern (an `as i32` cast would not vectorise)
     let ni = t.to_bits().wrapping_sub(MAGIC.to_bits());
-    let p = 1.0
-        + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let p = 1.0 + r * (1.0 + r * (0.5 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     p * f32::from_bits(ni.wrapping_add(127) << 23)
 }
 impl Real for f32 {
@@ -102,7 +103,8 @@ fn max8<T: Real>(v: &[T]) -> T {
 }
 
 fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
-    let (a, b) = l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op on a non-contiguous tensor".into()))?;
+    let (a, b) =
+        l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op on a non-contiguous tensor".into()))?;
     Ok(&s.as_slice::<T>()?[a..b])
 }
 
@@ -463,8 +465,10 @@ fn geglu_bwd_row<T: Real>(xr: &[T], gr: &[T], dr: &mut [T], h: usize) {
     {
         for i in 0..h {
             let (a, z) = (xr[i], xr[h + i]);
-            let cdf = <T as candle_core::WithDType>::from_f64(0.5) * (T::one() + (z * <T as candle_core::WithDType>::from_f64(FRAC_1_SQRT_2)).erf());
-            let pdf = <T as candle_core::WithDType>::from_f64(INV_SQRT_2PI) * (<T as candle_core::WithDType>::from_f64(-0.5) * z * z).fexp();
+            let cdf = <T as candle_core::WithDType>::from_f64(0.5)
+                * (T::one() + (z * <T as candle_core::WithDType>::from_f64(FRAC_1_SQRT_2)).erf());
+            let pdf = <T as candle_core::WithDType>::from_f64(INV_SQRT_2PI)
+                * (<T as candle_core::WithDType>::from_f64(-0.5) * z * z).fexp();
             dr[i] = gr[i] * z * cdf;
             dr[h + i] = gr[i] * a * (cdf + z * pdf);
         }

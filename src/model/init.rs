@@ -83,7 +83,8 @@ mod tests {
             let map = VarMap::new();
             let vb = seeded_builder(&map, seed, DType::F32, &dev);
             candle_nn::linear(8, 4, vb.pp("l")).unwrap();
-            let w: Vec<f32> = map.data().lock().unwrap()["l.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let w: Vec<f32> =
+                map.data().lock().unwrap()["l.weight"].as_tensor().flatten_all().unwrap().to_vec1().unwrap();
             w
         };
         assert_eq!(build(1), build(1));

@@ -101,10 +101,7 @@ pub struct FeedForward {
 
 impl FeedForward {
     pub fn new(dim: usize, mult: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(FeedForward {
-            up: linear(dim, dim * mult * 2, vb.pp("up"))?,
-            down: linear(dim * mult, dim, vb.pp("down"))?,
-        })
+        Ok(FeedForward { up: linear(dim, dim * mult * 2, vb.pp("up"))?, down: linear(dim * mult, dim, vb.pp("down"))? })
     }
 }
 

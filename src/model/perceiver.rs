@@ -22,12 +22,12 @@
 //! the encoder cross-attention (the paper's Eq. 13 writes the inputs as queries; its shapes are
 //! those of the decoder). Parameter groups for freezing: [`Group`].
 
+use super::layers::{linear, Linear};
 use super::layers::{Attention, FeedForward, LayerNorm};
 use super::sep::Codes;
 use crate::config::ModelConfig;
 use crate::voxel::{CHANNELS, ROTATION_BINS};
 use candle_core::{Module, Result, Tensor, D};
-use super::layers::{linear, Linear};
 use candle_nn::VarBuilder;
 
 const LRELU: f64 = 0.02;
@@ -193,8 +193,7 @@ impl PerceiverIO {
         } else {
             Latents::Shared(vb.get_with_hints((cfg.latents, cfg.latent_dim), "latents", init)?)
         };
-        let mut decoder =
-            Attention::new(td, cfg.latent_dim, cfg.cross_heads, cfg.dim_head, td, vb.pp("decoder.attn"))?;
+        let mut decoder = Attention::new(td, cfg.latent_dim, cfg.cross_heads, cfg.dim_head, td, vb.pp("decoder.attn"))?;
         if sep {
             decoder = decoder.with_lora(slots, rank, lora_vb.pp("decoder"))?;
         }
@@ -240,11 +239,10 @@ impl PerceiverIO {
         let q = n / p;
         let t = c.tokens();
         // patchify the channel-first grid: [b, f, q, p, q, p, q, p] -> [b, q, q, q, p, p, p, f] -> [b, t, p^3 f]
-        let patches = voxels.reshape(vec![b, f, q, p, q, p, q, p])?.permute(vec![0, 2, 4, 6, 3, 5, 7, 1])?.reshape((
-            b,
-            t,
-            p * p * p * f,
-        ))?;
+        let patches = voxels
+            .reshape(vec![b, f, q, p, q, p, q, p])?
+            .permute(vec![0, 2, 4, 6, 3, 5, 7, 1])?
+            .reshape((b, t, p * p * p * f))?;
         let vox_tokens = lrelu(&self.patch.forward(&patches)?)?;
         let prop = lrelu(&self.proprio.forward(proprio)?)?.unsqueeze(1)?.broadcast_as((b, t, c.token_dim / 2))?;
         let tokens = Tensor::cat(&[&vox_tokens, &prop.contiguous()?], D::Minus1)?;
@@ -252,10 +250,13 @@ impl PerceiverIO {
         let seq = Tensor::cat(&[&lang, &tokens], 1)?;
         let (_, sl, sd) = seq.dims3()?;
         // the positions as a bias over the flattened sequence: its gradient is one column sum
-        let seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &self.pos.reshape(sl * sd)?)?.reshape((b, sl, sd))?;
+        let seq =
+            super::fused::add_bias(&seq.reshape((b, sl * sd))?, &self.pos.reshape(sl * sd)?)?.reshape((b, sl, sd))?;
         // latents
         let (mut x, codes) = match (&self.latents, codes) {
-            (Latents::Shared(l), _) => (l.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?, None),
+            (Latents::Shared(l), _) => {
+                (l.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?, None)
+            }
             (Latents::Skill(per), Some(codes)) => {
                 if codes.index.dim(0)? != b {
                     candle_core::bail!("{} skill codes for a batch of {b}", codes.index.dim(0)?);
@@ -527,8 +528,10 @@ mod tests {
         // the samples' outputs depend on their own slot: swapping codes changes them
         let a = m.forward(&v, &p, &l, Some(&codes)).unwrap().translation;
         let b = m.forward(&v, &p, &l, Some(&Codes::new(&[1, 2], &dev).unwrap())).unwrap().translation;
-        let d0 = (a.get(0).unwrap() - b.get(0).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
-        let d1 = (a.get(1).unwrap() - b.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d0 =
+            (a.get(0).unwrap() - b.get(0).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
+        let d1 =
+            (a.get(1).unwrap() - b.get(1).unwrap()).unwrap().abs().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap();
         assert!(d0 > 0.0 && d1 == 0.0, "{d0} {d1}");
     }
 }

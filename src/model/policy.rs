@@ -92,7 +92,10 @@ impl Policy {
             }
         }
         if let Some(extra) = tensors.keys().find(|k| !vars.iter().any(|(n, _)| n == *k)) {
-            anyhow::bail!("{}: weight {extra} is not in this run's model: the checkpoint is of another model", origin.display());
+            anyhow::bail!(
+                "{}: weight {extra} is not in this run's model: the checkpoint is of another model",
+                origin.display()
+            );
         }
         for (name, var) in &vars {
             var.set(&tensors[name].to_dtype(DType::F32)?)?;

@@ -124,7 +124,11 @@ impl Lora {
         let mut a = Vec::with_capacity(slots);
         let mut b = Vec::with_capacity(slots);
         for h in 0..slots {
-            a.push(vb.get_with_hints((inp, rank), &format!("{h}.a"), candle_nn::Init::Randn { mean: 0.0, stdev: std })?);
+            a.push(vb.get_with_hints(
+                (inp, rank),
+                &format!("{h}.a"),
+                candle_nn::Init::Randn { mean: 0.0, stdev: std },
+            )?);
             b.push(vb.get_with_hints((rank, out), &format!("{h}.b"), candle_nn::Init::Const(0.0))?);
         }
         Ok(Lora { a, b })

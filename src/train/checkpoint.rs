@@ -60,14 +60,16 @@ fn safetensors_bytes(map: &BTreeMap<String, Tensor>) -> Result<Vec<u8>> {
 
 fn read_safetensors(path: &Path) -> Result<BTreeMap<String, Tensor>> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file ({e}); the checkpoint is corrupt", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| {
+        anyhow::anyhow!("{}: not a valid safetensors file ({e}); the checkpoint is corrupt", path.display())
+    })?;
     let mut out = BTreeMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != safetensors::Dtype::F32 {
             bail!("{}: tensor {name} is {:?}, expected F32", path.display(), view.dtype());
         }
-        let vals: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let vals: Vec<f32> =
+            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
         out.insert(name, Tensor::from_vec(vals, view.shape(), &Device::Cpu)?);
     }
     Ok(out)
@@ -115,7 +117,8 @@ pub fn latest(root: &Path) -> Result<Option<PathBuf>> {
 pub fn read_state(dir: &Path) -> Result<State> {
     let p = dir.join("state.json");
     let bytes = std::fs::read(&p).with_context(|| format!("cannot read {}", p.display()))?;
-    let st: State = serde_json::from_slice(&bytes).with_context(|| format!("{}: not a checkpoint state", p.display()))?;
+    let st: State =
+        serde_json::from_slice(&bytes).with_context(|| format!("{}: not a checkpoint state", p.display()))?;
     if st.format != FORMAT {
         bail!("{}: format {:?}, this build reads {FORMAT:?}", p.display(), st.format);
     }

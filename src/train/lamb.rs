@@ -174,7 +174,8 @@ mod tests {
         let vb = VarBuilder::from_varmap(&map, DType::F64, &dev);
         vb.get_with_hints(2, "w", candle_nn::Init::Const(0.0)).unwrap();
         map.data().lock().unwrap()["w"].set(&Tensor::new(&[3.0f64, -4.0], &dev).unwrap()).unwrap();
-        let mut opt = Lamb::new(&map, LambConfig { lr: 0.1, weight_decay: 0.0, ..LambConfig::default() }, &|_| true).unwrap();
+        let mut opt =
+            Lamb::new(&map, LambConfig { lr: 0.1, weight_decay: 0.0, ..LambConfig::default() }, &|_| true).unwrap();
         // grad = 2w = (6, -8), norm 10; clipped to 1 -> (0.6, -0.8): the first moment is 0.1 of that
         let loss = map.data().lock().unwrap()["w"].as_tensor().sqr().unwrap().sum_all().unwrap();
         let grads = loss.backward().unwrap();

@@ -3,6 +3,6 @@
 pub mod lamb;
 
 pub use lamb::{Lamb, LambConfig};
-pub mod data;
 pub mod checkpoint;
+pub mod data;
 pub mod run;

@@ -148,7 +148,9 @@ pub fn batch_grads(
     } else {
         std::thread::scope(|s| {
             let hs: Vec<_> = chunks.into_iter().map(|c| s.spawn(|| work(c))).collect();
-            hs.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked")))).collect()
+            hs.into_iter()
+                .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked"))))
+                .collect()
         })
     };
     let mut total: Option<(Vec<Option<candle_core::Tensor>>, [f64; 5])> = None;
@@ -540,9 +542,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             .append(true)
             .open(&log_path)
             .with_context(|| format!("cannot open {}", log_path.display()))?;
-        let save_extra = |summaries: &Vec<StageSummary>, evals: &Vec<Vec<SkillEval>>, owners: &Vec<String>, es: f64| {
-            serde_json::json!({ "stages": summaries, "evals": evals, "owners": owners, "eval_seconds": es })
-        };
+        let save_extra = |summaries: &Vec<StageSummary>, evals: &Vec<Vec<SkillEval>>, owners: &Vec<String>, es: f64| serde_json::json!({ "stages": summaries, "evals": evals, "owners": owners, "eval_seconds": es });
         while state.iteration < st.iterations {
             if opts.stop_after.is_some_and(|n| done_this_process >= n) {
                 bar.abandon();
@@ -572,14 +572,18 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                     Routing::Oracle => samples
                         .iter()
                         .map(|s| {
-                            let name =
-                                if s.skill < data.len() { &data[s.skill].skill } else { &mem_refs[s.skill - data.len()].skill };
+                            let name = if s.skill < data.len() {
+                                &data[s.skill].skill
+                            } else {
+                                &mem_refs[s.skill - data.len()].skill
+                            };
                             owners.iter().position(|o| o == name).unwrap_or(0)
                         })
                         .collect(),
                 }),
             };
-            let (grads, p) = batch_grads(&policy, &opt, samples, codes.as_deref(), opts.threads, &*strategy, teacher.as_ref())?;
+            let (grads, p) =
+                batch_grads(&policy, &opt, samples, codes.as_deref(), opts.threads, &*strategy, teacher.as_ref())?;
             let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
             let grad_norm = opt.step_with(&grads, lr, t.clip_norm)?;
             let loss_v = p.iter().sum::<f64>();
@@ -645,7 +649,13 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         checkpoint::update_state(&dir, &state)?;
         write_results(setting, root, &evals, &summaries, &owners, sep, eval_seconds)?;
         if let Some(s) = summaries.last() {
-            eprintln!("stage {} done: {:.1} s of training, loss {:.3}: {}", m + 1, s.seconds, s.final_loss, dir.display());
+            eprintln!(
+                "stage {} done: {:.1} s of training, loss {:.3}: {}",
+                m + 1,
+                s.seconds,
+                s.final_loss,
+                dir.display()
+            );
         }
         state.stage += 1;
         state.iteration = 0;
