@@ -58,7 +58,6 @@ pub fn run(a: EvalArgs) -> Result<i32> {
         (Some(run), None) => {
             let setting = run_setting(run)?;
             let mut evals = Vec::new();
-            let mut owners: Vec<String> = Vec::new();
             for (m, st) in setting.stages.iter().enumerate() {
                 let dir = run.join("checkpoints").join(checkpoint::dir_name(m, st.iterations));
                 if !dir.join("state.json").is_file() {
@@ -66,7 +65,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
                 }
                 let policy = load_checkpoint(&dir)?;
                 let state = checkpoint::read_state(&dir)?;
-                owners =
+                let owners: Vec<String> =
                     serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
                 let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
                 let skills = if a.skills.is_empty() { setting.skills_in_order() } else { a.skills.clone() };
@@ -97,7 +96,6 @@ pub fn run(a: EvalArgs) -> Result<i32> {
             std::fs::create_dir_all(&out)?;
             crate::util::write_atomic(&out.join("matrix.csv"), m.to_csv().as_bytes())?;
             crate::util::write_atomic(&out.join("evals.json"), &serde_json::to_vec_pretty(&evals)?)?;
-            let _ = owners;
             if let Ok(x) =
                 (Matrix { stage_of: m.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(), ..m.clone() })
                     .metrics()
@@ -121,7 +119,6 @@ pub fn run(a: EvalArgs) -> Result<i32> {
             };
             let mut rows = Vec::new();
             for sk in &skills {
-                crate::sim::tasks::lookup(sk)?;
                 let spec = crate::sim::tasks::lookup(sk)?;
                 let oracle = owners.iter().position(|o| o == sk);
                 let r = crate::eval::evaluate_skill(

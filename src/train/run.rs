@@ -467,8 +467,6 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         truncate_log(&log_path, 0, 0)?;
     }
 
-    let dev = Device::Cpu;
-    let _ = &dev;
     let mut cache: BTreeMap<String, SkillData> = BTreeMap::new();
     let mut batcher = Batcher::new(cfg.grid)?;
     let mut done_this_process = 0u64;
@@ -535,8 +533,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         let stage_start = Instant::now();
         let mut window = Instant::now();
         let mut window_iters = 0u64;
-        let mut last_loss = f64::NAN;
-        let _ = last_loss;
+        let mut last_loss;
         let mut log = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
