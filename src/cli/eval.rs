@@ -43,11 +43,13 @@ fn run_setting(run: &Path) -> Result<Setting> {
     serde_json::from_str(&text).with_context(|| format!("{}: not a setting", p.display()))
 }
 
-fn load_checkpoint(dir: &Path) -> Result<Policy> {
+/// The policy of a checkpoint and the skill that opened each of its SEP slots (for oracle routing).
+fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>)> {
     let st = checkpoint::read_state(dir)?;
     let mut p = Policy::new(&st.model, st.sep, 0)?;
     checkpoint::load_policy(dir, &mut p)?;
-    Ok(p)
+    let owners = serde_json::from_value(st.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
+    Ok((p, owners))
 }
 
 pub fn run(a: EvalArgs) -> Result<i32> {
@@ -63,10 +65,7 @@ pub fn run(a: EvalArgs) -> Result<i32> {
                 if !dir.join("state.json").is_file() {
                     break;
                 }
-                let policy = load_checkpoint(&dir)?;
-                let state = checkpoint::read_state(&dir)?;
-                let owners: Vec<String> =
-                    serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
+                let (policy, owners) = load_checkpoint(&dir)?;
                 let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
                 let skills = if a.skills.is_empty() { setting.skills_in_order() } else { a.skills.clone() };
                 let mut row = Vec::new();
@@ -106,11 +105,8 @@ pub fn run(a: EvalArgs) -> Result<i32> {
             Ok(0)
         }
         (None, Some(dir)) => {
-            let policy = load_checkpoint(dir)?;
+            let (policy, owners) = load_checkpoint(dir)?;
             let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
-            let state = checkpoint::read_state(dir)?;
-            let owners: Vec<String> =
-                serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
             let skills = if a.skills.is_empty() {
                 let run = dir.parent().and_then(|p| p.parent()).context("checkpoint outside a run: give --skills")?;
                 run_setting(run)?.skills_in_order()

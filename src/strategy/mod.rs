@@ -43,7 +43,7 @@ pub trait Strategy: Send + Sync {
     /// only in the stage that opened them.
     fn trainable(&self, name: &str, stage: usize, bank: Option<&SkillBank>) -> bool {
         match Group::of(name) {
-            Group::Slot(h) => bank.is_some_and(|b| b.opened.get(h).is_some_and(|&s| s == stage)),
+            Group::Slot(h) => slot_opened_in(bank, h, stage),
             _ => true,
         }
     }
@@ -51,6 +51,11 @@ pub trait Strategy: Send + Sync {
     fn extra_loss(&self, _x: &LossInput) -> Result<Option<Tensor>> {
         Ok(None)
     }
+}
+
+/// Was SEP slot `h` opened in `stage` (so that it trains now)?
+pub fn slot_opened_in(bank: Option<&SkillBank>, h: usize, stage: usize) -> bool {
+    bank.is_some_and(|b| b.opened.get(h).is_some_and(|&s| s == stage))
 }
 
 pub fn for_method(setting: &Setting) -> Box<dyn Strategy> {

@@ -50,7 +50,7 @@ impl Strategy for NbAgent {
     }
     fn trainable(&self, name: &str, stage: usize, bank: Option<&SkillBank>) -> bool {
         match Group::of(name) {
-            Group::Slot(h) => bank.is_some_and(|b| b.opened.get(h).is_some_and(|&s| s == stage)),
+            Group::Slot(h) => super::slot_opened_in(bank, h, stage),
             Group::Trunk => stage == 0,
             Group::Io => true,
         }
