@@ -354,3 +354,27 @@ fn same_seed_gives_bit_identical_states_and_images() {
     let c = episode_bits(12);
     assert_ne!(a.0, c.0, "another seed gives another scene");
 }
+
+/// Every Kitchen expert, quantised as a 32^3 voxel policy would act (voxel-centre targets at a
+/// random grid alignment, 5-degree rotation bins), still succeeds on at least 10 of 12 test seeds:
+/// the tasks leave more clearance than half a voxel (1.6 cm) wherever a target meets geometry.
+/// (Measured over 40 seeds with `examples/quantised_experts.rs`: 85-100% per Kitchen skill.)
+#[test]
+fn kitchen_experts_survive_32_cubed_quantisation() {
+    use nbagent::sim::tasks::{suite, Suite};
+    use rand::{Rng, SeedableRng};
+    let cfg = nbagent::config::SimConfig::default_preset();
+    let voxel = 1.0 / 32.0;
+    let mut report = Vec::new();
+    for spec in suite(Suite::Kitchen) {
+        let mut ok = 0;
+        for e in 0..12u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(e);
+            let offset: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.0..voxel));
+            let mut ep = spec.episode(&cfg, 1_000_000 + e, e as usize % spec.variations).unwrap();
+            ok += ep.run_expert_quantised(voxel, offset).success as usize;
+        }
+        report.push((spec.name, ok));
+    }
+    assert!(report.iter().all(|&(_, ok)| ok >= 10), "quantised expert successes of 12: {report:?}");
+}

@@ -95,7 +95,8 @@ impl Task for CloseMicrowave {
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let theta = self.angle(world);
         // the gripper's half depth (palm) plus the door's half thickness plus clearance
-        let start = self.push_pose(theta, 0.06);
+        // (3 cm, plus 1.5 cm for a target half a 32^3 voxel off)
+        let start = self.push_pose(theta, 0.075);
         // one push along the chord to nearly shut: the door runs ahead of the gripper
         let end = self.push_pose(10.0f32.to_radians(), 0.03);
         vec![

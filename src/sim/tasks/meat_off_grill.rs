@@ -2,7 +2,7 @@
 //! set it down beside the grill. Success: nothing grasped and the meat inside the `success`
 //! volume beside the grill (RLBench). Variations: chicken, steak.
 
-use super::common::{at, fill, grasp_height, place_base, top_down, yaw_of};
+use super::common::{at, fill, place_base, top_down, yaw_of};
 use super::open_grill::{grill_body, GRILL_HALF, GRILL_TOP};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
@@ -20,6 +20,12 @@ const TEMPLATES: [&str; 3] = [
 pub const MEATS: [&str; 2] = ["chicken", "steak"];
 /// Centre of the success volume beside the grill, in the grill frame.
 const DROP: [f32; 3] = [0.0, -(GRILL_HALF[1] + 0.16), 0.0];
+/// The meats are at most 4.4 cm across the jaws (1.8 cm to spare per finger when open) and 4 cm
+/// or more tall, and the expert grasps 1.2 cm below the top: a target half a 32^3 voxel (1.6 cm)
+/// off sideways or low still clears the meat and the grate.
+const CHICKEN_R: f32 = 0.022;
+const STEAK_HALF: [f32; 3] = [0.045, 0.022, 0.02];
+const GRIP_BELOW_TOP: f32 = 0.012;
 
 pub struct MeatOffGrill {
     base: Pose,
@@ -39,15 +45,15 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
     let steak_xy = [jitter(rng), 0.08 + jitter(rng)];
     let chicken = world.add_object(
         "chicken",
-        base * Pose::from_translation(Vector::new(chicken_xy[0], chicken_xy[1], z + 0.025)),
-        ColliderBuilder::capsule_x(0.035, 0.025).density(900.0).friction(0.9),
+        base * Pose::from_translation(Vector::new(chicken_xy[0], chicken_xy[1], z + CHICKEN_R)),
+        ColliderBuilder::capsule_x(0.035, CHICKEN_R).density(900.0).friction(0.9),
         [215, 160, 90],
         true,
     );
     let steak = world.add_object(
         "steak",
-        base * Pose::from_translation(Vector::new(steak_xy[0], steak_xy[1], z + 0.012)),
-        ColliderBuilder::cuboid(0.045, 0.032, 0.012).density(900.0).friction(0.9),
+        base * Pose::from_translation(Vector::new(steak_xy[0], steak_xy[1], z + STEAK_HALF[2])),
+        ColliderBuilder::cuboid(STEAK_HALF[0], STEAK_HALF[1], STEAK_HALF[2]).density(900.0).friction(0.9),
         [150, 40, 35],
         true,
     );
@@ -57,7 +63,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         "grill/success",
         ColliderBuilder::cuboid(0.1, 0.1, 0.05).translation(Vector::new(DROP[0], DROP[1], 0.05)),
     );
-    let (meat, half_height) = if variation == 0 { (chicken, 0.025) } else { (steak, 0.012) };
+    let (meat, half_height) = if variation == 0 { (chicken, CHICKEN_R) } else { (steak, STEAK_HALF[2]) };
     Box::new(MeatOffGrill { base, meat, sensor, word: MEATS[variation], half_height })
 }
 
@@ -74,7 +80,7 @@ impl Task for MeatOffGrill {
         let m = world.body_pose(self.meat);
         // fingers close across the meat's short side: the grill frame's y axis turned by the meat's yaw
         let rot = top_down(yaw_of(m.rotation));
-        let grasp_z = grasp_height(m.translation.z + self.half_height, m.translation.z - self.half_height);
+        let grasp_z = m.translation.z + self.half_height - GRIP_BELOW_TOP;
         let p = m.translation;
         let drop = at(&self.base, [DROP[0], DROP[1], 0.0]);
         vec![

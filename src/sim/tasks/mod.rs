@@ -289,6 +289,30 @@ impl Episode {
             .collect()
     }
 
+    /// The expert as a voxel policy would act it out: every keyframe's position snapped to the
+    /// centre of its voxel in a grid of `voxel` metres whose alignment is drawn once per episode
+    /// (`offset`, each in `[0, voxel)`: augmentation and scene placement make every alignment
+    /// occur), its rotation snapped to the 5-degree bins; closed loop, stopping at the first
+    /// successful step. This is the ceiling a policy with a perfect voxel classifier reaches, and
+    /// the task designs keep it high at the CPU default's 32^3 grid (`tests/sim.rs`).
+    pub fn run_expert_quantised(&mut self, voxel: f32, offset: [f32; 3]) -> EpisodeResult {
+        use crate::voxel::action::{rotation_bins, rotation_of_bins};
+        let actions: Vec<KeyframeAction> = self
+            .task
+            .expert(&self.world)
+            .into_iter()
+            .map(|mut a| {
+                for (i, o) in offset.iter().enumerate() {
+                    let x = a.position[i] + o;
+                    a.position[i] = (x / voxel).floor() * voxel + voxel / 2.0 - o;
+                }
+                a.rotation = rotation_of_bins(rotation_bins(a.rotation));
+                a
+            })
+            .collect();
+        self.run_actions(&actions, true, &mut |_, _| {})
+    }
+
     /// Run the scripted expert to its last keyframe (a demonstration).
     pub fn run_expert(&mut self, record: &mut dyn FnMut(&World, &KeyframeAction)) -> EpisodeResult {
         let actions = self.task.expert(&self.world);

@@ -21,7 +21,11 @@ pub const GRILL_TOP: f32 = 0.12;
 pub const GRILL_HALF: [f32; 2] = [0.12, 0.18];
 /// Lid hinge (rear top edge) and handle position in the lid frame.
 const HINGE: [f32; 3] = [-0.12, 0.0, GRILL_TOP];
-const HANDLE: [f32; 3] = [0.30, 0.0, 0.03];
+/// The bar stands 9 cm clear of the lid's front edge: open jaws around it keep 3 cm from the lid,
+/// more than the half-voxel error (1.6 cm) of a 32^3 grid's target.
+const HANDLE: [f32; 3] = [0.33, 0.0, 0.03];
+/// Where the lid's front edge is, in the lid frame.
+const LID_FRONT: f32 = 2.0 * GRILL_HALF[0];
 const SUCCESS_TURN: f32 = 50.0f32 * std::f32::consts::PI / 180.0;
 
 /// The grill's fixed body (legs, bowl, grate) at `base`.
@@ -74,7 +78,11 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         world.add_part(
             lid,
             &format!("grill/handle_post{i}"),
-            ColliderBuilder::cuboid(0.03, 0.006, 0.006).translation(Vector::new(HANDLE[0] - 0.035, s * 0.06, 0.03)),
+            ColliderBuilder::cuboid((HANDLE[0] - LID_FRONT) / 2.0, 0.006, 0.006).translation(Vector::new(
+                (HANDLE[0] + LID_FRONT) / 2.0,
+                s * 0.06,
+                0.03,
+            )),
             [170, 170, 175],
         );
     }
@@ -114,8 +122,9 @@ impl Task for OpenGrill {
         let theta = self.angle(world);
         let above = self.handle_pose(theta, 0.1);
         let grasp = self.handle_pose(theta, 0.0);
-        let mid = self.handle_pose(theta + 35.0f32.to_radians(), 0.0);
-        let up = self.handle_pose(theta + 70.0f32.to_radians(), 0.0);
+        let mid = self.handle_pose(theta + 42.0f32.to_radians(), 0.0);
+        // 85 degrees against the 50 needed: a grasp off the bar's centre (a quantised target) lags the arc
+        let up = self.handle_pose(theta + 85.0f32.to_radians(), 0.0);
         vec![
             KeyframeAction::new(above.translation, above.rotation, true, false),
             KeyframeAction::new(grasp.translation, grasp.rotation, false, false),

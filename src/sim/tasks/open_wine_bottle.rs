@@ -4,7 +4,9 @@
 //! twist 175 degrees, lift 10 cm.
 //!
 //! Difference from RLBench: there the cap is not a registered graspable and the real gripper's
-//! friction turns it; our gripper holds only graspables, so the cap is registered.
+//! friction turns it; our gripper holds only graspables, so the cap is registered. The bottle is
+//! fixed (RLBench: free) and the cap is 5 cm tall (RLBench: ~3 cm), so that a target quantised to
+//! a 32^3 grid still twists the cap (see `tests/sim.rs`, quantised experts).
 
 use super::common::{place_base, top_down};
 use super::Task;
@@ -22,7 +24,10 @@ const BODY_H: f32 = 0.2;
 const NECK_R: f32 = 0.014;
 const NECK_H: f32 = 0.08;
 const CAP_R: f32 = 0.018;
-const CAP_H: f32 = 0.035;
+/// A tall cap held 1.5 cm below its top: the finger tips stay 2.5 cm above the cap's bottom, so a
+/// target half a 32^3 voxel (1.6 cm) low still twists without the fingers sweeping through the neck.
+const CAP_H: f32 = 0.05;
+const GRIP_BELOW_TOP: f32 = 0.015;
 const RELEASE_TURN: f32 = 150.0f32 * std::f32::consts::PI / 180.0;
 
 pub struct OpenWineBottle {
@@ -42,7 +47,9 @@ fn upright(h: f32, r: f32, z: f32) -> ColliderBuilder {
 pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<dyn Task> {
     let base = place_base(rng, (0.0, 0.35), (-0.25, 0.25), 0.0);
     let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-    let bottle = world.add_body(RigidBodyBuilder::dynamic().pose(base).can_sleep(false));
+    // fixed (standing in a holder): with a free bottle, twisting a cap held off its axis by a
+    // quantised target turns the whole bottle on the table rather than the cap on the bottle
+    let bottle = world.add_body(RigidBodyBuilder::fixed().pose(base));
     world.add_part(
         bottle,
         "wine_bottle/body",
@@ -103,7 +110,7 @@ impl Task for OpenWineBottle {
 
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let c = world.body_pose(self.cap);
-        let p = c.translation + Vector::new(0.0, 0.0, CAP_H / 2.0 - 0.005);
+        let p = c.translation + Vector::new(0.0, 0.0, CAP_H - 0.005 - GRIP_BELOW_TOP);
         let rot = top_down(self.yaw);
         let twisted = Rotation::from_rotation_z(175.0f32.to_radians()) * rot;
         vec![

@@ -5,6 +5,7 @@
 use super::common::{fill, grasp_height, place_base, rgb8, sample_apart, top_down, COLORS};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
+use crate::sim::gripper::{FINGER_HALF, MAX_OPENING};
 use crate::sim::world::World;
 use crate::sim::{Pose, Rotation, Vector, TABLE_TOP_Z};
 use rand::Rng;
@@ -12,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
 const TEMPLATES: [&str; 3] = ["pick up the %s cup", "grasp the %s cup and lift it", "lift the %s cup"];
-const CUP_R: f32 = 0.03;
+const CUP_R: f32 = 0.035;
 const CUP_H: f32 = 0.09;
 
 pub struct PickUpCup {
@@ -58,7 +59,8 @@ fn add_cup(world: &mut World, name: &str, pos: Vector, color: [u8; 3]) -> RigidB
 pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<dyn Task> {
     let base = place_base(rng, (0.0, 0.35), (-0.25, 0.25), 0.0);
     let p1 = (base.translation.x, base.translation.y);
-    let p2 = sample_apart(rng, (-0.05, 0.4), (-0.3, 0.3), &[p1], 0.12);
+    // 16 cm apart: the outer jaw of a rim grasp reaches 10 cm from the cup's centre
+    let p2 = sample_apart(rng, (-0.05, 0.4), (-0.3, 0.3), &[p1], 0.16);
     let (name, rgb) = COLORS[variation];
     let mut other = rng.random_range(0..COLORS.len() - 1);
     if other >= variation {
@@ -88,8 +90,15 @@ impl Task for PickUpCup {
     }
 
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
-        let p = world.body_pose(self.cup).translation;
-        let z = grasp_height(p.z + CUP_H, p.z);
+        // a rim grasp: the jaws straddle the wall on one side, the inner finger in the middle of
+        // the cup (1.8 cm from the wall either way) and the outer one 5 cm outside it; a grasp across
+        // the whole cup would leave 3 mm per finger, less than the half-voxel error (1.6 cm) of a
+        // 32^3 grid's target
+        let c = world.body_pose(self.cup).translation;
+        let inner = MAX_OPENING + FINGER_HALF[1];
+        let rim = Rotation::from_rotation_z(self.yaw) * Vector::Y * inner;
+        let p = c + rim;
+        let z = grasp_height(c.z + CUP_H, c.z);
         let rot = top_down(self.yaw);
         vec![
             KeyframeAction::new(Vector::new(p.x, p.y, z + 0.1), rot, true, false),

@@ -26,13 +26,16 @@ pub const BOTTLE_R: f32 = 0.03;
 pub const BOTTLE_H: f32 = 0.18;
 const NECK_H: f32 = 0.07;
 /// Compartment centres along the rack's y; seen from the camera (+x), left is -y.
-const SLOT_Y: [f32; 3] = [0.0, -0.1, 0.1];
+const SLOT_Y: [f32; 3] = [0.0, -0.12, 0.12];
+/// Half the inner width of a compartment: the 6 cm bottle has 2.5 cm to spare on each side, more
+/// than the half-voxel error of a 32^3 grid (1.6 cm), so a policy's quantised target still fits.
+const SLOT_HALF: f32 = 0.06;
 pub const RACK_FLOOR: f32 = 0.01;
 const WALL_H: f32 = 0.14;
 
 /// A wine rack of upright compartments at `base`, centred at `ys`; returns one sensor each.
 pub fn build_rack(world: &mut World, base: Pose, ys: &[f32]) -> Vec<ColliderHandle> {
-    let half_w = ys.iter().map(|y| y.abs()).fold(0.0, f32::max) + 0.05;
+    let half_w = ys.iter().map(|y| y.abs()).fold(0.0, f32::max) + SLOT_HALF;
     let body = world.add_body(RigidBodyBuilder::fixed().pose(base));
     let wood = [120, 75, 40];
     let add = |world: &mut World, name: &str, h: [f32; 3], c: [f32; 3]| {
@@ -45,7 +48,7 @@ pub fn build_rack(world: &mut World, base: Pose, ys: &[f32]) -> Vec<ColliderHand
     };
     add(world, "floor", [0.065, half_w, RACK_FLOOR / 2.0], [0.0, 0.0, RACK_FLOOR / 2.0]);
     add(world, "back", [0.005, half_w, WALL_H / 2.0], [-0.065, 0.0, WALL_H / 2.0]);
-    let mut walls: Vec<f32> = ys.iter().flat_map(|y| [y - 0.05, y + 0.05]).collect();
+    let mut walls: Vec<f32> = ys.iter().flat_map(|y| [y - SLOT_HALF, y + SLOT_HALF]).collect();
     walls.sort_by(f32::total_cmp);
     walls.dedup_by(|a, b| (*a - *b).abs() < 1e-4);
     for (i, y) in walls.iter().enumerate() {
@@ -106,7 +109,9 @@ pub fn bottle_to_slot(
     let rot = top_down(yaw_of(base.rotation) + std::f32::consts::FRAC_PI_2);
     let carry = TABLE_TOP_Z + WALL_H + 0.03 + grip_above_bottom;
     let slot = at(base, [0.0, slot_y, 0.0]);
-    let place_z = TABLE_TOP_Z + RACK_FLOOR + 0.004 + grip_above_bottom;
+    // released 2.5 cm above the floor: a quantised target up to half a 32^3 voxel lower still
+    // clears it, and the bottle drops upright into the compartment
+    let place_z = TABLE_TOP_Z + RACK_FLOOR + 0.025 + grip_above_bottom;
     let mut out = vec![
         KeyframeAction::new(Vector::new(b.x, b.y, z + 0.1), rot, true, false),
         KeyframeAction::new(Vector::new(b.x, b.y, z), rot, false, false),

@@ -24,6 +24,8 @@ const HANDLE: [f32; 3] = [0.008, 0.011, 0.035];
 const SLOT_FLOOR: f32 = 0.02;
 const BLOCK_TOP: f32 = 0.12;
 const BOARD: [f32; 3] = [0.09, 0.13, 0.01];
+/// Where the expert holds the handle, below its top.
+const GRIP_BELOW_TOP: f32 = 0.02;
 
 pub struct PutKnife {
     knife: RigidBodyHandle,
@@ -103,7 +105,11 @@ impl Task for PutKnife {
 
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let k = world.body_pose(self.knife);
-        let handle_mid = k.transform_point(Vector::new(0.0, 0.0, 2.0 * BLADE[2] + HANDLE[2]));
+        // held 2 cm below the handle's top: the palm (4 cm above the tool-centre point) then
+        // clears the top by 2 cm and the fingers hold 3 cm of handle, so a target half a 32^3
+        // voxel (1.6 cm) off in height still grasps without the palm meeting the handle
+        let grip_along = 2.0 * BLADE[2] + 2.0 * HANDLE[2] - GRIP_BELOW_TOP;
+        let handle_mid = k.transform_point(Vector::new(0.0, 0.0, grip_along));
         // fingers across the knife's thickness (its local x)
         let rot = top_down(yaw_of(k.rotation) + std::f32::consts::FRAC_PI_2);
         let lift = Vector::new(0.0, 0.0, 0.17);
@@ -111,7 +117,7 @@ impl Task for PutKnife {
         // the approach axis, with the fingers closing vertically
         let flat = rot * Rotation::from_rotation_x(std::f32::consts::FRAC_PI_2);
         let along = flat * Vector::Z; // from the handle towards the blade tip
-        let knife_centre_offset = BLADE[2] + HANDLE[2]; // handle middle -> knife middle
+        let knife_centre_offset = grip_along - (BLADE[2] + HANDLE[2]); // grip -> knife middle
         let board_top = self.board_pose.translation.z + 2.0 * BOARD[2];
         let over = at(&self.board_pose, [0.0, 0.0, 0.0]) - along * knife_centre_offset;
         vec![
@@ -119,7 +125,7 @@ impl Task for PutKnife {
             KeyframeAction::new(handle_mid, rot, false, false),
             KeyframeAction::new(handle_mid + lift, rot, false, false),
             KeyframeAction::new(Vector::new(over.x, over.y, board_top + 0.2), flat, false, false),
-            KeyframeAction::new(Vector::new(over.x, over.y, board_top + 0.075), flat, true, false),
+            KeyframeAction::new(Vector::new(over.x, over.y, board_top + 0.085), flat, true, false),
         ]
     }
 }

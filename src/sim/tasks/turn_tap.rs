@@ -14,6 +14,12 @@ const TEMPLATES: [&str; 3] = ["turn %s tap", "rotate the %s tap", "grasp the %s 
 pub const SIDES: [&str; 2] = ["left", "right"];
 const HANDLE_Z: f32 = 0.1;
 const SUCCESS_TURN: f32 = 1.57;
+/// The lever is 4 cm tall on a stem thinner than the lever is wide, and the expert holds it 1.2
+/// cm below its top: the finger tips stay 1.8 cm above the stem, so a target half a 32^3 voxel
+/// (1.6 cm) low still turns without the fingers sweeping through the stem.
+const LEVER_HALF_H: f32 = 0.02;
+const STEM_R: f32 = 0.007;
+const GRIP_BELOW_TOP: f32 = 0.012;
 
 pub struct TurnTap {
     body: RigidBodyHandle,
@@ -43,7 +49,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         world.add_part(
             body,
             &format!("tap/{}_stem", SIDES[i]),
-            ColliderBuilder::cylinder(0.045, 0.01)
+            ColliderBuilder::cylinder(0.045, STEM_R)
                 .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
                 .translation(Vector::new(0.0, *y, 0.055)),
             [200, 200, 210],
@@ -57,7 +63,9 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
         world.add_part(
             h,
             &format!("tap/{}_handle", SIDES[i]),
-            ColliderBuilder::cuboid(0.045, 0.01, 0.012).translation(Vector::new(0.0, 0.0, 0.012)).density(500.0),
+            ColliderBuilder::cuboid(0.045, 0.01, LEVER_HALF_H)
+                .translation(Vector::new(0.0, 0.0, LEVER_HALF_H))
+                .density(500.0),
             if i == 0 { [60, 90, 200] } else { [200, 60, 60] },
         );
         world.graspable.push(h);
@@ -79,7 +87,7 @@ impl Task for TurnTap {
 
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let h = world.body_pose(self.handle);
-        let p = h.translation + Vector::new(0.0, 0.0, 0.012);
+        let p = h.translation + Vector::new(0.0, 0.0, 2.0 * LEVER_HALF_H - GRIP_BELOW_TOP);
         // fingers close across the lever (its local y)
         let rot = top_down(yaw_of(h.rotation));
         let turned = Rotation::from_rotation_z(100.0f32.to_radians()) * rot;
