@@ -89,7 +89,8 @@ impl Task for CloseLaptopLid {
         let deg = |d: f32| d.to_radians();
         vec![
             k(self.push_pose(theta, 0.06), false),
-            k(self.push_pose(theta, 0.015), false),
+            // 3.5 cm off the lid: a target half a 32^3 voxel (1.6 cm) closer still clears it
+            k(self.push_pose(theta, 0.035), false),
             k(self.push_pose(deg(70.0), 0.015), true),
             k(self.push_pose(deg(35.0), 0.015), true),
             k(self.push_pose(0.0, 0.012), true),

@@ -22,9 +22,12 @@ const TEMPLATES: [&str; 5] = [
     "turn the lamp on",
     "close the gripper and press on the button until the light turns on",
 ];
-pub const BUTTON_HALF: [f32; 3] = [0.02, 0.02, 0.008];
+/// A tall cap (3.6 cm) with a long travel, pressed 2 cm: a target half a 32^3 voxel (1.6 cm) high
+/// still presses it past the 3 mm latch, and one 1.6 cm low stops short of the housing.
+pub const BUTTON_HALF: [f32; 3] = [0.02, 0.02, 0.018];
+pub const PRESS_DEPTH: f32 = 0.02;
 /// How far a button travels, and the displacement that counts as pressed.
-pub const BUTTON_TRAVEL: f32 = 0.01;
+pub const BUTTON_TRAVEL: f32 = 0.036;
 
 /// A sprung button on a fixed housing at `pose` (its top at `pose.z + top`).
 pub struct Button {
@@ -99,7 +102,7 @@ impl Button {
         let xy = |z: f32| Vector::new(p.translation.x, p.translation.y, z);
         let mut out = vec![
             KeyframeAction::new(xy(top + 0.01 + 0.06), rot, false, false),
-            KeyframeAction::new(xy(top + 0.01 - 0.008), rot, false, true),
+            KeyframeAction::new(xy(top + 0.01 - PRESS_DEPTH), rot, false, true),
         ];
         if with_up {
             out.push(KeyframeAction::new(xy(top + 0.01 + 0.06), rot, false, true));

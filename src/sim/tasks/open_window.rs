@@ -24,7 +24,10 @@ const SASH_H: f32 = 0.3;
 const HINGE: [f32; 3] = [0.0, -SASH_W / 2.0, 0.05];
 /// Handle hub on the sash's outer face (sash frame), 7 cm from its free edge (room for the
 /// fingers beside the frame's post).
-const HUB: [f32; 3] = [0.03, SASH_W - 0.07, SASH_H / 2.0];
+/// The hub stands 3.8 cm off the sash's face on a spindle: the finger tips (1 cm past the
+/// tool-centre point) then stop 2.8 cm short of the face, so a target half a 32^3 voxel (1.6 cm)
+/// closer still clears the sash.
+const HUB: [f32; 3] = [0.05, SASH_W - 0.07, SASH_H / 2.0];
 const UNLOCK: f32 = 80.0f32 * std::f32::consts::PI / 180.0;
 const SUCCESS_TURN: f32 = 30.0f32 * std::f32::consts::PI / 180.0;
 
@@ -84,6 +87,16 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         handle,
         "window/handle_hub",
         ColliderBuilder::cuboid(0.012, 0.012, 0.012).density(300.0),
+        [90, 90, 95],
+    );
+    // the spindle from the hub back to 2 mm off the sash's face
+    let spindle_half = (HUB[0] - 0.012 - 0.012 - 0.002) / 2.0;
+    world.add_part(
+        handle,
+        "window/handle_spindle",
+        ColliderBuilder::cuboid(spindle_half, 0.005, 0.005)
+            .translation(Vector::new(-0.012 - spindle_half, 0.0, 0.0))
+            .density(300.0),
         [90, 90, 95],
     );
     // the lever hangs down from the hub; turning it (about the sash's normal) lifts it sideways

@@ -2,7 +2,7 @@
 //! the cabinet inside it. Success: the block inside the drawer's sensor (RLBench
 //! `DetectedCondition(item, success_<opt>)`, the sensor moves with the drawer); yaw ±π/8.
 
-use super::common::{fill, grasp_height, place_base, top_down, yaw_of};
+use super::common::{fill, place_base, top_down, yaw_of};
 use super::open_drawer::{build_cabinet, Cabinet, LEVELS};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
@@ -56,7 +56,9 @@ impl Task for PutItemInDrawer {
         let mut out = self.cabinet.open_keyframes(world, self.level, PULL);
         let b = world.body_pose(self.item);
         let rot = top_down(yaw_of(b.rotation));
-        let z = grasp_height(b.translation.z + BLOCK_H, b.translation.z - BLOCK_H);
+        // 1.2 cm below the top and released 2.5 cm above the drawer floor: a target half a 32^3
+        // voxel (1.6 cm) low still clears the cabinet top and the floor
+        let z = b.translation.z + BLOCK_H - 0.012;
         let p = b.translation;
         // over the part of the drawer now outside the cabinet, clear of the handles above
         let inside = self.cabinet.drawer_floor(self.level, PULL + 0.07);
@@ -67,8 +69,8 @@ impl Task for PutItemInDrawer {
             KeyframeAction::new(Vector::new(p.x, p.y, z), rot, false, false),
             KeyframeAction::new(Vector::new(p.x, p.y, carry), rot, false, false),
             KeyframeAction::new(Vector::new(inside.x, inside.y, carry), rot, false, false),
-            KeyframeAction::new(Vector::new(inside.x, inside.y, inside.z + hold + 0.01), rot, false, false),
-            KeyframeAction::new(Vector::new(inside.x, inside.y, inside.z + hold + 0.01), rot, true, false),
+            KeyframeAction::new(Vector::new(inside.x, inside.y, inside.z + hold + 0.025), rot, false, false),
+            KeyframeAction::new(Vector::new(inside.x, inside.y, inside.z + hold + 0.025), rot, true, false),
             KeyframeAction::new(Vector::new(inside.x, inside.y, carry), rot, true, false),
         ]);
         out
