@@ -32,6 +32,11 @@ pub struct ModelConfig {
     pub bank_slots: usize,
     #[serde(default = "default_lora_rank")]
     pub lora_rank: usize,
+    /// Add fixed 3-D Fourier features to the voxel tokens' learned positions
+    /// (`model::perceiver::fourier_positions`; PerAct: learned only). Absent means off, which is
+    /// what checkpoints written before the option existed were trained with.
+    #[serde(default)]
+    pub fourier_positions: bool,
 }
 
 fn default_bank_slots() -> usize {
@@ -84,5 +89,29 @@ impl ModelConfig {
         }
         check_range(src, "depth", self.depth, 0, 32)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A model config (or a checkpoint's recorded one) written before `fourier_positions` existed
+    /// reads as off, the architecture it was trained with; the presets turn it on.
+    #[test]
+    fn fourier_positions_default_off_and_presets_on() {
+        let old: String = include_str!("../../configs/model/cpu.toml")
+            .lines()
+            .filter(|l| !l.starts_with("fourier_positions"))
+            .collect::<Vec<_>>()
+            .join("\n");
+        let cfg = ModelConfig::from_toml(&old, Path::new("old.toml")).unwrap();
+        assert!(!cfg.fourier_positions);
+        assert!(ModelConfig::tiny().fourier_positions);
+        let json = serde_json::to_value(&cfg).unwrap();
+        let mut map = json.as_object().unwrap().clone();
+        map.remove("fourier_positions");
+        let back: ModelConfig = serde_json::from_value(serde_json::Value::Object(map)).unwrap();
+        assert_eq!(back, cfg);
     }
 }

@@ -131,9 +131,15 @@ pub struct TrainConfig {
     /// Global gradient-norm clip; 0 turns it off.
     #[serde(default = "default_clip")]
     pub clip_norm: f64,
-    /// PerAct's SE(3) augmentation of every sample.
+    /// SE(3) augmentation of every sample (PerAct's).
     #[serde(default = "default_true")]
     pub augment: bool,
+    /// Its largest shift per axis, m (PerAct: 0.125).
+    #[serde(default = "default_shift")]
+    pub augment_shift: f64,
+    /// Its largest yaw, degrees, a multiple of 5 (PerAct: 45).
+    #[serde(default = "default_yaw")]
+    pub augment_yaw: i32,
     #[serde(default = "default_log_every")]
     pub log_every: u64,
     #[serde(default = "default_checkpoint_every")]
@@ -151,6 +157,20 @@ fn default_clip() -> f64 {
 }
 fn default_true() -> bool {
     true
+}
+fn default_shift() -> f64 {
+    crate::data::augment::MAX_SHIFT as f64
+}
+fn default_yaw() -> i32 {
+    crate::data::augment::MAX_YAW_DEG
+}
+
+impl TrainConfig {
+    /// The augmentation range, or `None` when off.
+    pub fn augmentation(&self) -> Option<crate::data::augment::Range> {
+        self.augment
+            .then_some(crate::data::augment::Range { shift: self.augment_shift as f32, yaw_deg: self.augment_yaw })
+    }
 }
 fn default_log_every() -> u64 {
     10
@@ -368,6 +388,16 @@ impl Setting {
         }
         if !(self.train.clip_norm >= 0.0 && self.train.clip_norm.is_finite()) {
             return Err(src.invalid("train.clip_norm", self.train.clip_norm, "0 (off) or a positive number"));
+        }
+        if !(self.train.augment_shift >= 0.0 && self.train.augment_shift <= 0.5) {
+            return Err(src.invalid("train.augment_shift", self.train.augment_shift, "metres in [0, 0.5]"));
+        }
+        if !(0..=180).contains(&self.train.augment_yaw) || self.train.augment_yaw % 5 != 0 {
+            return Err(src.invalid(
+                "train.augment_yaw",
+                self.train.augment_yaw,
+                "degrees in [0, 180], a multiple of 5",
+            ));
         }
         check_range(src, "train.log_every", self.train.log_every, 1, 1_000_000)?;
         check_range(src, "train.checkpoint_every", self.train.checkpoint_every, 1, 10_000_000)?;

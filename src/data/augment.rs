@@ -13,24 +13,44 @@ pub const MAX_YAW_DEG: i32 = 45;
 pub const YAW_STEP_DEG: i32 = 5;
 const TRIES: usize = 100;
 
+/// How far augmentation moves a sample: shifts up to `shift` m per axis, yaw up to `yaw_deg`
+/// degrees in 5-degree steps. PerAct's is [`Range::PERACT`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Range {
+    pub shift: f32,
+    pub yaw_deg: i32,
+}
+
+impl Range {
+    pub const PERACT: Range = Range { shift: MAX_SHIFT, yaw_deg: MAX_YAW_DEG };
+}
+
 /// Draw a transform, apply it to `points` (in place, NaN stay NaN) and return the moved action
-/// with the transform used (identity when no draw kept the action in the grid).
+/// with the transform used (identity when no draw kept the action in the grid). PerAct's range.
 pub fn augment(
     rng: &mut ChaCha8Rng,
     spec: &GridSpec,
     points: &mut [[f32; 3]],
     action: &KeyframeAction,
 ) -> (KeyframeAction, Pose) {
+    augment_in(rng, spec, points, action, Range::PERACT)
+}
+
+/// [`augment`] within `range`.
+pub fn augment_in(
+    rng: &mut ChaCha8Rng,
+    spec: &GridSpec,
+    points: &mut [[f32; 3]],
+    action: &KeyframeAction,
+    range: Range,
+) -> (KeyframeAction, Pose) {
     let bins = ActionBins::new(*spec);
     let b = spec.bounds;
     let centre = Vector::new((b[0] + b[3]) / 2.0, (b[1] + b[4]) / 2.0, (b[2] + b[5]) / 2.0);
-    let steps = MAX_YAW_DEG / YAW_STEP_DEG;
+    let steps = range.yaw_deg / YAW_STEP_DEG;
+    let m = range.shift;
     for _ in 0..TRIES {
-        let shift = Vector::new(
-            rng.random_range(-MAX_SHIFT..=MAX_SHIFT),
-            rng.random_range(-MAX_SHIFT..=MAX_SHIFT),
-            rng.random_range(-MAX_SHIFT..=MAX_SHIFT),
-        );
+        let shift = Vector::new(rng.random_range(-m..=m), rng.random_range(-m..=m), rng.random_range(-m..=m));
         let yaw = ((rng.random_range(-steps..=steps) * YAW_STEP_DEG) as f32).to_radians();
         // about the centre: x' = R (x - c) + c + shift
         let t = Pose::from_translation(centre + shift)
@@ -89,6 +109,22 @@ mod tests {
         for _ in 0..100 {
             let (moved, _) = augment(&mut rng, &spec, &mut [], &action);
             assert!(ActionBins::new(spec).voxel_of(moved.position).is_some());
+        }
+    }
+
+    #[test]
+    fn a_narrower_range_bounds_the_shift_and_keeps_the_rotation_without_yaw() {
+        let spec = GridSpec::rlbench(32).unwrap();
+        let mut rng = crate::util::rng_for(7, "augment-range");
+        let range = Range { shift: 0.05, yaw_deg: 0 };
+        let q = Rotation::from_rotation_x(2.0);
+        for _ in 0..200 {
+            let action = KeyframeAction::new(Vector::new(0.2, 0.0, 1.0), q, false, true);
+            let (moved, t) = augment_in(&mut rng, &spec, &mut [], &action, range);
+            let d = moved.position - action.position;
+            assert!(d.abs().max_element() <= 0.05 + 1e-6, "{d:?}");
+            assert!((moved.rotation - q).length() < 1e-6 && (t.rotation - Rotation::IDENTITY).length() < 1e-6);
+            assert_eq!((moved.gripper_open, moved.ignore_collisions), (false, true));
         }
     }
 }

@@ -141,6 +141,51 @@ impl Group {
     }
 }
 
+/// Fourier bands per axis of [`fourier_positions`] at most: frequencies pi, 2 pi, 4 pi, 8 pi over the grid.
+pub const FOURIER_BANDS: usize = 4;
+
+/// Bands per axis for a config: at most [`FOURIER_BANDS`], as many as fit in the token (6 channels
+/// a band), and none finer than one half-cycle per token (`2^k <= q`).
+pub fn fourier_bands(cfg: &ModelConfig) -> usize {
+    let q = (cfg.grid / cfg.patch).max(1);
+    let finest = (usize::BITS - 1 - q.leading_zeros()) as usize + 1; // floor(log2 q) + 1
+    FOURIER_BANDS.min(cfg.token_dim / 6).min(finest)
+}
+
+/// `[1, lang_len + tokens, token_dim]`: zero on the language positions; on voxel token
+/// `(ix, iy, iz)` (the patchify order), `sin` and `cos` of `2^k pi u` for each axis's centre
+/// `u = (i + 0.5) / q` and `k <` [`fourier_bands`], in the first `6 * bands` channels.
+///
+/// Difference from PerAct, whose positions are learned only: with 10-40x fewer iterations a
+/// learned embedding initialised at N(0, 0.02) tells the decoder almost nothing about where a
+/// token is, and the translation head must find targets in free space (above a handle, over a
+/// rack) by position. The learned embedding is kept and adds to these.
+pub fn fourier_positions(cfg: &ModelConfig, dev: &candle_core::Device) -> Result<Tensor> {
+    let td = cfg.token_dim;
+    let q = cfg.grid / cfg.patch;
+    let seq = cfg.lang_len + cfg.tokens();
+    let mut v = vec![0f32; seq * td];
+    let nb = fourier_bands(cfg);
+    for ix in 0..q {
+        for iy in 0..q {
+            for iz in 0..q {
+                let t = (ix * q + iy) * q + iz;
+                let row = &mut v[(cfg.lang_len + t) * td..][..td];
+                for (a, i) in [ix, iy, iz].into_iter().enumerate() {
+                    let u = (i as f32 + 0.5) / q as f32;
+                    for k in 0..nb {
+                        let w = std::f32::consts::PI * (1u32 << k) as f32 * u;
+                        let c = (a * nb + k) * 2;
+                        row[c] = w.sin();
+                        row[c + 1] = w.cos();
+                    }
+                }
+            }
+        }
+    }
+    Tensor::from_vec(v, (1, seq, td), dev)
+}
+
 #[derive(Debug, Clone)]
 pub struct PerceiverIO {
     cfg: ModelConfig,
@@ -148,6 +193,10 @@ pub struct PerceiverIO {
     proprio: Linear,
     lang: Linear,
     pos: Tensor,
+    /// Fixed 3-D Fourier features of each voxel token's place in the grid (zero on the language
+    /// positions, and everywhere without `fourier_positions`), added to the learned positions:
+    /// not a parameter.
+    pos_fixed: Tensor,
     /// PerAct's shared latents, or SEP's skill latents (one per slot).
     latents: Latents,
     cross: Block,
@@ -205,6 +254,11 @@ impl PerceiverIO {
             proprio: linear(4, td / 2, vb.pp("proprio"))?,
             lang: linear(cfg.lang_dim, td, vb.pp("lang"))?,
             pos: vb.get_with_hints((1, seq, td), "pos", init)?,
+            pos_fixed: if cfg.fourier_positions {
+                fourier_positions(cfg, vb.device())?
+            } else {
+                Tensor::zeros((1, seq, td), candle_core::DType::F32, vb.device())?
+            },
             latents,
             cross: lora(cross, "cross_attn")?,
             blocks,
@@ -250,8 +304,8 @@ impl PerceiverIO {
         let seq = Tensor::cat(&[&lang, &tokens], 1)?;
         let (_, sl, sd) = seq.dims3()?;
         // the positions as a bias over the flattened sequence: its gradient is one column sum
-        let seq =
-            super::fused::add_bias(&seq.reshape((b, sl * sd))?, &self.pos.reshape(sl * sd)?)?.reshape((b, sl, sd))?;
+        let pos = (&self.pos + &self.pos_fixed)?.reshape(sl * sd)?;
+        let seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
         // latents
         let (mut x, codes) = match (&self.latents, codes) {
             (Latents::Shared(l), _) => {
@@ -343,6 +397,35 @@ mod tests {
             collision: Tensor::new(&[0u32, 1][..b], dev).unwrap(),
         };
         (vox, prop, lang, t)
+    }
+
+    #[test]
+    fn fourier_positions_are_zero_on_language_and_distinct_on_voxel_tokens() {
+        let cfg = crate::config::setting::load_model("tiny").unwrap();
+        let f = fourier_positions(&cfg, &candle_core::Device::Cpu).unwrap();
+        let (q, td, l) = (cfg.grid / cfg.patch, cfg.token_dim, cfg.lang_len);
+        let v: Vec<Vec<f32>> = f.squeeze(0).unwrap().to_vec2().unwrap();
+        assert_eq!(v.len(), l + q * q * q);
+        assert!(v[..l].iter().flatten().all(|&x| x == 0.0));
+        // token (ix, iy, iz) = (1, 0, 2): x band 0 is sin/cos(pi * 1.5 / q), z band 1 is 2 pi * 2.5 / q
+        let row = &v[l + q * q + 2];
+        let u = |i: f32| (i + 0.5) / q as f32;
+        assert!((row[0] - (std::f32::consts::PI * u(1.0)).sin()).abs() < 1e-6);
+        assert!((row[1] - (std::f32::consts::PI * u(1.0)).cos()).abs() < 1e-6);
+        let nb = fourier_bands(&cfg);
+        assert!(nb >= 2, "tiny has {nb} bands");
+        let zb1 = (2 * nb + 1) * 2;
+        assert!((row[zb1] - (2.0 * std::f32::consts::PI * u(2.0)).sin()).abs() < 1e-6);
+        assert!(row[6 * nb..].iter().all(|&x| x == 0.0));
+        assert!(6 * nb <= td);
+        let cpu = crate::config::setting::load_model("cpu").unwrap();
+        assert_eq!(fourier_bands(&cpu), 4, "cpu: 8 tokens an axis, 64 channels");
+        for a in l..v.len() {
+            for b in a + 1..v.len() {
+                let d: f32 = v[a].iter().zip(&v[b]).map(|(x, y)| (x - y).powi(2)).sum();
+                assert!(d > 1e-3, "tokens {a} and {b} share a position code");
+            }
+        }
     }
 
     #[test]

@@ -178,17 +178,16 @@ impl Batcher {
         rng: &mut ChaCha8Rng,
         data: &SkillData,
         skill: usize,
-        augment: bool,
+        augment: Option<crate::data::augment::Range>,
         enc: &TextEncoder,
     ) -> Result<Sample> {
         let ep = &data.episodes[rng.random_range(0..data.episodes.len())];
         let pair = ep.pairs[rng.random_range(0..ep.pairs.len())];
         let o = ep.obs_at(pair.obs_step);
         let mut points = ep.points(o);
-        let action = if augment {
-            crate::data::augment::augment(rng, &self.spec, &mut points, &pair.action).0
-        } else {
-            pair.action
+        let action = match augment {
+            Some(range) => crate::data::augment::augment_in(rng, &self.spec, &mut points, &pair.action, range).0,
+            None => pair.action,
         };
         let bins = ActionBins::new(self.spec);
         let Some(target) = bins.discretize(&action) else {
@@ -208,7 +207,7 @@ impl Batcher {
         skills: &[&SkillData],
         memory: &[&SkillData],
         b: usize,
-        augment: bool,
+        augment: Option<crate::data::augment::Range>,
         enc: &TextEncoder,
     ) -> Result<Vec<Sample>> {
         let from_memory = if memory.is_empty() { 0 } else { b / 2 };

@@ -547,7 +547,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             }
             let it = state.iteration;
             let mut rng = crate::util::rng_for(setting.seed, &format!("batch/{m}/{it}"));
-            let samples = batcher.draw(&mut rng, &data, &mem_refs, t.batch, t.augment, &enc)?;
+            let samples = batcher.draw(&mut rng, &data, &mem_refs, t.batch, t.augmentation(), &enc)?;
             let codes: Option<Vec<usize>> = match policy.bank.as_mut() {
                 None => None,
                 Some(bank) => Some(match setting.routing {

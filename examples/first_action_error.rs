@@ -1,0 +1,68 @@
+//! How far a checkpoint's first action lands from the expert's first keyframe on test seeds:
+//! the Chebyshev distance in voxels, whether all three rotation bins are within one bin, and
+//! whether the gripper and collision flags match. A direct read of how well the policy locates
+//! things in scenes it never saw, without the executor in the way.
+//!
+//!     cargo run --release --example first_action_error -- <checkpoint dir> [kitchen|living_room] [episodes]
+use nbagent::config::SimConfig;
+use nbagent::model::policy::Policy;
+use nbagent::sim::tasks::{suite, Suite};
+use nbagent::sim::{CameraRig, Frame, Renderer};
+use nbagent::train::checkpoint;
+use nbagent::voxel::{ActionBins, GridSpec, VoxelGrid};
+use std::path::Path;
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = args.get(1).expect("usage: first_action_error <checkpoint dir> [suite] [episodes]").clone();
+    let which = Suite::parse(args.get(2).map_or("kitchen", |s| s.as_str())).expect("suite: kitchen or living_room");
+    let episodes: usize = args.get(3).map_or(12, |s| s.parse().expect("episodes: a number"));
+    let st = checkpoint::read_state(Path::new(&dir)).unwrap();
+    let mut p = Policy::new(&st.model, st.sep, 0).unwrap();
+    checkpoint::load_policy(Path::new(&dir), &mut p).unwrap();
+    let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
+    let sim = SimConfig::default_preset();
+    let rig = CameraRig::from_config(&sim.cameras);
+    let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();
+    let bins = ActionBins::new(spec_grid);
+    for spec in suite(which) {
+        let mut dv = Vec::new();
+        let mut rot_ok = 0;
+        let mut n = 0;
+        let mut flags_ok = 0;
+        for e in 0..episodes {
+            let ep = spec.episode(&sim, 1_000_000 + e as u64, e % spec.variations).unwrap();
+            let acts = ep.task.expert(&ep.world);
+            let mut renderer = Renderer::new();
+            let mut frame = Frame::new(sim.cameras.width, sim.cameras.height);
+            renderer.render(&ep.world, &rig.front, &mut frame);
+            let pts = rig.front.world_points(&frame);
+            let mut grid = VoxelGrid::new(spec_grid);
+            let vox = grid.voxelize(&pts, &frame.rgb).unwrap().to_vec();
+            let lang = enc.encode(&ep.instruction).unwrap();
+            let open = ep.world.gripper.opening / nbagent::sim::gripper::MAX_OPENING;
+            let finger = (open * nbagent::sim::gripper::MAX_OPENING).clamp(0.0, nbagent::sim::gripper::MAX_OPENING);
+            let proprio = [(open > 0.95) as u8 as f32, finger, finger, nbagent::data::pairs::t_norm(0)];
+            let slot = nbagent::eval::slot_for(&p, nbagent::config::setting::Routing::Bank, &lang.sentence, None);
+            let d = nbagent::eval::act(&p, &vox, proprio, &lang, slot).unwrap();
+            let want = bins.discretize(&acts[0]).unwrap();
+            let dist = (0..3).map(|i| (d.voxel[i] as i64 - want.voxel[i] as i64).abs()).max().unwrap();
+            dv.push(dist);
+            let rd = (0..3)
+                .map(|i| {
+                    let x = (d.rotation[i] as i64 - want.rotation[i] as i64).rem_euclid(72);
+                    x.min(72 - x)
+                })
+                .max()
+                .unwrap();
+            rot_ok += (rd <= 1) as usize;
+            flags_ok += (d.gripper_open == want.gripper_open && d.ignore_collisions == want.ignore_collisions) as usize;
+            n += 1;
+        }
+        dv.sort();
+        let med = dv[dv.len() / 2];
+        println!(
+            "{:34} voxel error median {med:2}, sorted {:?}; rotation within a bin {}/{}; flags {}/{}",
+            spec.name, dv, rot_ok, n, flags_ok, n
+        );
+    }
+}
