@@ -121,19 +121,30 @@ pub fn episode_files(data: &Path, skill: &str, n: usize) -> Result<Vec<PathBuf>>
     Ok(files)
 }
 
-/// Read episodes (in parallel) and reduce them for training.
+/// Read the first `n` episodes (in parallel) and reduce them for training. An episode whose
+/// expert failed (recorded with `success = false`, e.g. 1 of 100 open_wine_bottle seeds) is left
+/// out with a note on stderr, as RLBench's `get_demos` drops a failed attempt: the skill trains
+/// on the successful ones among its first `n`.
 pub fn load_skill(data: &Path, skill: &str, n: usize, threads: usize) -> Result<SkillData> {
     let files = episode_files(data, skill, n)?;
-    let episodes = crate::util::parallel_map(files.len(), threads.max(1), &|i| -> Result<TrainEpisode> {
+    let episodes = crate::util::parallel_map(files.len(), threads.max(1), &|i| -> Result<Option<TrainEpisode>> {
         let f = &files[i];
         let ep = Episode::read(f)?;
         if ep.skill != skill {
             bail!("{}: an episode of {} in the folder of {skill}", f.display(), ep.skill);
         }
-        TrainEpisode::from_episode(&ep, f)
+        if !ep.success {
+            eprintln!("note: {} is a failed demonstration (the expert missed); not trained on", f.display());
+            return Ok(None);
+        }
+        TrainEpisode::from_episode(&ep, f).map(Some)
     })
     .into_iter()
     .collect::<Result<Vec<_>>>()?;
+    let episodes: Vec<TrainEpisode> = episodes.into_iter().flatten().collect();
+    if episodes.is_empty() {
+        bail!("{skill}: none of its first {n} training demonstrations succeeded");
+    }
     Ok(SkillData { skill: skill.to_string(), episodes })
 }
 
