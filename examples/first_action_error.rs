@@ -39,9 +39,7 @@ fn main() {
             let mut grid = VoxelGrid::new(spec_grid);
             let vox = grid.voxelize(&pts, &frame.rgb).unwrap().to_vec();
             let lang = enc.encode(&ep.instruction).unwrap();
-            let open = ep.world.gripper.opening / nbagent::sim::gripper::MAX_OPENING;
-            let finger = (open * nbagent::sim::gripper::MAX_OPENING).clamp(0.0, nbagent::sim::gripper::MAX_OPENING);
-            let proprio = [(open > 0.95) as u8 as f32, finger, finger, nbagent::data::pairs::t_norm(0)];
+            let proprio = nbagent::eval::proprio_of(&ep.world, 0);
             let slot = nbagent::eval::slot_for(&p, nbagent::config::setting::Routing::Bank, &lang.sentence, None);
             let d = nbagent::eval::act(&p, &vox, proprio, &lang, slot).unwrap();
             let want = bins.discretize(&acts[0]).unwrap();

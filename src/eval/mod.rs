@@ -76,6 +76,14 @@ pub fn act(
     })
 }
 
+/// The policy's proprio input before action `t`: [open, finger, finger, t_norm], as the training
+/// pairs have it.
+pub fn proprio_of(world: &crate::sim::world::World, t: usize) -> [f32; 4] {
+    let open = world.gripper.opening / MAX_OPENING;
+    let finger = (open * MAX_OPENING).clamp(0.0, MAX_OPENING);
+    [(open > 0.95) as u8 as f32, finger, finger, t_norm(t)]
+}
+
 /// Where an instruction is routed: the bank (read only), or the oracle slot of the skill.
 pub fn slot_for(policy: &Policy, routing: Routing, sentence: &[f32], oracle: Option<usize>) -> Option<usize> {
     let bank = policy.bank.as_ref()?;
@@ -126,10 +134,7 @@ pub fn rollout(
         }
         let points = rig.front.world_points(&frame);
         let voxels = grid.voxelize(&points, &frame.rgb)?.to_vec();
-        let open = ep.world.gripper.opening / MAX_OPENING;
-        let finger = (open * MAX_OPENING).clamp(0.0, MAX_OPENING);
-        let proprio = [(open > 0.95) as u8 as f32, finger, finger, t_norm(t)];
-        let d = act(policy, &voxels, proprio, &lang, slot)?;
+        let d = act(policy, &voxels, proprio_of(&ep.world, t), &lang, slot)?;
         let action = bins.continuous(&d);
         outcome.actions = t + 1;
         match ep.step_action(&action) {
