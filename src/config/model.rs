@@ -37,6 +37,14 @@ pub struct ModelConfig {
     /// what checkpoints written before the option existed were trained with.
     #[serde(default)]
     pub fourier_positions: bool,
+    /// Channels of the translation head's per-voxel skip (0 = none): PerAct concatenates the
+    /// full-resolution voxel features `d0` with the upsampled decoder output before its final
+    /// convolutions, so a voxel's own contents reach its logit. Here each voxel's 10 channels go
+    /// through a linear map to this many features and a token-wise gate (a linear map of the
+    /// token's decoded features) weighs them into the voxel's logit (`model::perceiver`). Absent
+    /// means 0, what checkpoints written before the option existed were trained with.
+    #[serde(default)]
+    pub voxel_skip: usize,
 }
 
 fn default_bank_slots() -> usize {
@@ -88,6 +96,10 @@ impl ModelConfig {
             check_range(src, k, v, 1, 4096)?;
         }
         check_range(src, "depth", self.depth, 0, 32)?;
+        let widths = crate::model::fused::SKIP_WIDTHS;
+        if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
+            return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));
+        }
         Ok(())
     }
 }
@@ -95,6 +107,25 @@ impl ModelConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `voxel_skip` is 0 or a width with a kernel; anything else names the key; absent is 0.
+    #[test]
+    fn voxel_skip_widths_are_checked() {
+        let cpu = include_str!("../../configs/model/cpu.toml");
+        let with = |v: &str| {
+            let text: String = cpu
+                .lines()
+                .map(|l| if l.starts_with("voxel_skip") { format!("voxel_skip = {v}") } else { l.to_string() })
+                .collect::<Vec<_>>()
+                .join("\n");
+            ModelConfig::from_toml(&text, Path::new("m.toml"))
+        };
+        assert_eq!(with("16").unwrap().voxel_skip, 16);
+        let err = with("12").unwrap_err().to_string();
+        assert!(err.contains("voxel_skip") && err.contains("12"), "{err}");
+        let old: String = cpu.lines().filter(|l| !l.starts_with("voxel_skip")).collect::<Vec<_>>().join("\n");
+        assert_eq!(ModelConfig::from_toml(&old, Path::new("old.toml")).unwrap().voxel_skip, 0);
+    }
 
     /// A model config (or a checkpoint's recorded one) written before `fourier_positions` existed
     /// reads as off, the architecture it was trained with; the presets turn it on.

@@ -513,6 +513,334 @@ pub fn geglu(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Geglu)
 }
 
+// ---------------------------------------------------------------- voxel skip
+
+/// The translation head's per-voxel skip: for row `r` (a token) and voxel `v` of its patch,
+/// `out[r, v] = sum_j g[r, j] * lrelu(w[j] . x[r, v] + b[j])`, from `x [R, P, f]`,
+/// `wb [k, f + 1]` (weights, then the bias) and `g [R, k]`. As candle ops this was a 10-channel
+/// matmul, a leaky ReLU and a batched matmul over a [R, P, k] intermediate, several passes over
+/// 8 MB each way; here nothing of size R x P x k is stored (the backward recomputes it).
+struct VoxelSkip {
+    slope: f64,
+}
+
+/// Rows (tokens) per chunk of the backward's weight-gradient sum: partial sums per chunk are
+/// added in chunk order, so the bits do not depend on the thread count.
+const SKIP_ROWS: usize = 32;
+
+struct SkipDims {
+    p: usize,
+    f: usize,
+    k: usize,
+}
+
+/// `[w | b]` as `[k, f + 1]` -> `wt [f + 1, k]` (row `f` the bias), so the loops over the
+/// k features run over contiguous memory and vectorise.
+fn skip_transpose<T: Real>(wb: &[T], d: &SkipDims) -> Vec<T> {
+    let SkipDims { f, k, .. } = *d;
+    let mut wt = vec![T::zero(); (f + 1) * k];
+    for j in 0..k {
+        for c in 0..=f {
+            wt[c * k + j] = wb[j * (f + 1) + c];
+        }
+    }
+    wt
+}
+
+/// Widths of the voxel skip that have a kernel (the feature loops unrolled to a constant length).
+pub const SKIP_WIDTHS: [usize; 5] = [4, 8, 16, 32, 64];
+
+/// `h = W x + b` for one voxel.
+#[inline(always)]
+fn skip_pre<T: Real, const K: usize>(wt: &[T], xv: &[T], f: usize) -> [T; K] {
+    let mut h: [T; K] = wt[f * K..(f + 1) * K].try_into().expect("K wide");
+    for (w, &xc) in wt.chunks_exact(K).zip(&xv[..f]) {
+        for (hj, &wj) in h.iter_mut().zip(w) {
+            *hj = *hj + wj * xc;
+        }
+    }
+    h
+}
+
+/// Forward of consecutive tokens (`x` [rows, P, f], `g` [rows, K], `o` [rows, P]).
+#[inline(always)]
+fn skip_fwd_rows<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], d: &SkipDims, slope: T) {
+    let SkipDims { p, f, .. } = *d;
+    for (r, orow) in o.chunks_mut(p).enumerate() {
+        let gr = &g[r * K..(r + 1) * K];
+        for (v, ov) in orow.iter_mut().enumerate() {
+            let at = r * p + v;
+            let mut h = skip_pre::<T, K>(wt, &x[at * f..(at + 1) * f], f);
+            for (hj, &gj) in h.iter_mut().zip(gr) {
+                let a = if *hj > T::zero() { *hj } else { slope * *hj };
+                *hj = gj * a;
+            }
+            *ov = sum8(K, |j| h[j]);
+        }
+    }
+}
+
+/// Backward of consecutive tokens: their `dx` and `dg` rows, and their part of `dwt`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn skip_bwd_rows<T: Real, const K: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    mut dx: Option<&mut [T]>,
+    dg: &mut [T],
+    dwt: &mut [T],
+    d: &SkipDims,
+    slope: T,
+) {
+    let SkipDims { p, f, .. } = *d;
+    for (r, dgr) in dg.chunks_mut(K).enumerate() {
+        let gr = &g[r * K..(r + 1) * K];
+        for v in 0..p {
+            let at = r * p + v;
+            let xv = &x[at * f..(at + 1) * f];
+            let gv = go[at];
+            let h = skip_pre::<T, K>(wt, xv, f);
+            let mut dh = [T::zero(); K];
+            for (((dgj, dhj), &hj), &gj) in dgr.iter_mut().zip(dh.iter_mut()).zip(&h).zip(gr) {
+                let pos = hj > T::zero();
+                let a = if pos { hj } else { slope * hj };
+                let da = if pos { T::one() } else { slope };
+                *dgj = *dgj + gv * a;
+                *dhj = gv * gj * da;
+            }
+            if let Some(dx) = dx.as_deref_mut() {
+                let dxv = &mut dx[at * f..(at + 1) * f];
+                for (dxc, w) in dxv.iter_mut().zip(wt.chunks_exact(K)) {
+                    *dxc = sum8(K, |j| dh[j] * w[j]);
+                }
+            }
+            for (dw, &xc) in dwt.chunks_exact_mut(K).zip(xv) {
+                for (dwj, &dhj) in dw.iter_mut().zip(&dh) {
+                    *dwj = *dwj + dhj * xc;
+                }
+            }
+            let db = &mut dwt[f * K..(f + 1) * K];
+            for (dbj, &dhj) in db.iter_mut().zip(&dh) {
+                *dbj = *dbj + dhj;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn skip_fwd_rows_avx2<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], d: &SkipDims, slope: T) {
+    skip_fwd_rows::<T, K>(x, wt, g, o, d, slope)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn skip_bwd_rows_avx2<T: Real, const K: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    dx: Option<&mut [T]>,
+    dg: &mut [T],
+    dwt: &mut [T],
+    d: &SkipDims,
+    slope: T,
+) {
+    skip_bwd_rows::<T, K>(x, wt, g, go, dx, dg, dwt, d, slope)
+}
+
+fn skip_fwd_chunk<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], d: &SkipDims, slope: T) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { skip_fwd_rows_avx2::<T, K>(x, wt, g, o, d, slope) };
+        return;
+    }
+    skip_fwd_rows::<T, K>(x, wt, g, o, d, slope)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn skip_bwd_chunk<T: Real, const K: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    dx: Option<&mut [T]>,
+    dg: &mut [T],
+    dwt: &mut [T],
+    d: &SkipDims,
+    slope: T,
+) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { skip_bwd_rows_avx2::<T, K>(x, wt, g, go, dx, dg, dwt, d, slope) };
+        return;
+    }
+    skip_bwd_rows::<T, K>(x, wt, g, go, dx, dg, dwt, d, slope)
+}
+
+/// Calls `$f::<T, K>($args)` for the run-time width `$k` (one of [`SKIP_WIDTHS`]).
+macro_rules! by_width {
+    ($k:expr, $f:ident, $t:ty, $($a:expr),*) => {
+        match $k {
+            4 => $f::<$t, 4>($($a),*),
+            8 => $f::<$t, 8>($($a),*),
+            16 => $f::<$t, 16>($($a),*),
+            32 => $f::<$t, 32>($($a),*),
+            64 => $f::<$t, 64>($($a),*),
+            k => unreachable!("voxel skip width {k} (checked in skip_dims)"),
+        }
+    };
+}
+
+fn skip_fwd<T: Real>(x: &[T], wb: &[T], g: &[T], d: &SkipDims, slope: T) -> Vec<T> {
+    let SkipDims { p, f, k } = *d;
+    let wt = skip_transpose(wb, d);
+    let mut out = vec![T::zero(); x.len() / f];
+    let chunk = |(o, (xc, gc)): (&mut [T], (&[T], &[T]))| by_width!(k, skip_fwd_chunk, T, xc, &wt, gc, o, d, slope);
+    let (co, cx, cg) = (SKIP_ROWS * p, SKIP_ROWS * p * f, SKIP_ROWS * k);
+    if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        out.par_chunks_mut(co).zip(x.par_chunks(cx).zip(g.par_chunks(cg))).for_each(chunk);
+    } else {
+        out.chunks_mut(co).zip(x.chunks(cx).zip(g.chunks(cg))).for_each(chunk);
+    }
+    out
+}
+
+/// (dx, dwb, dg) of [`skip_fwd`] for the output gradient `go [R, P]`; `dx` only `with_dx` (the
+/// voxels are data in training, and dx is a third of the work).
+fn skip_bwd<T: Real>(
+    x: &[T],
+    wb: &[T],
+    g: &[T],
+    go: &[T],
+    d: &SkipDims,
+    slope: T,
+    with_dx: bool,
+) -> (Option<Vec<T>>, Vec<T>, Vec<T>) {
+    let SkipDims { p, f, k } = *d;
+    let wt = skip_transpose(wb, d);
+    let mut dx = if with_dx { vec![T::zero(); x.len()] } else { Vec::new() };
+    let mut dg = vec![T::zero(); g.len()];
+    let (co, cx, cg) = (SKIP_ROWS * p, SKIP_ROWS * p * f, SKIP_ROWS * k);
+    // one chunk of SKIP_ROWS tokens: its dx and dg rows, and its partial dwt
+    let chunk = |(i, (dxc, dgc)): (usize, (Option<&mut [T]>, &mut [T]))| -> Vec<T> {
+        let mut dwt = vec![T::zero(); (f + 1) * k];
+        let rows = dgc.len() / k;
+        let (xc, gc) = (&x[i * cx..i * cx + rows * p * f], &g[i * cg..i * cg + rows * k]);
+        let goc = &go[i * co..i * co + rows * p];
+        by_width!(k, skip_bwd_chunk, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope);
+        dwt
+    };
+    let par = x.len() >= PAR_MIN && rayon::current_num_threads() > 1;
+    let parts: Vec<Vec<T>> = match (with_dx, par) {
+        (true, true) => {
+            dx.par_chunks_mut(cx).zip(dg.par_chunks_mut(cg)).map(|(a, b)| (Some(a), b)).enumerate().map(chunk).collect()
+        }
+        (true, false) => {
+            dx.chunks_mut(cx).zip(dg.chunks_mut(cg)).map(|(a, b)| (Some(a), b)).enumerate().map(chunk).collect()
+        }
+        (false, true) => dg.par_chunks_mut(cg).map(|b| (None, b)).enumerate().map(chunk).collect(),
+        (false, false) => dg.chunks_mut(cg).map(|b| (None, b)).enumerate().map(chunk).collect(),
+    };
+    let mut dwt = vec![T::zero(); (f + 1) * k];
+    for part in &parts {
+        for (a, &b) in dwt.iter_mut().zip(part) {
+            *a = *a + b;
+        }
+    }
+    // back to [k, f + 1]
+    let mut dwb = vec![T::zero(); k * (f + 1)];
+    for j in 0..k {
+        for c in 0..=f {
+            dwb[j * (f + 1) + c] = dwt[c * k + j];
+        }
+    }
+    (with_dx.then_some(dx), dwb, dg)
+}
+
+fn skip_dims(x: &Layout, wb: &Layout, g: &Layout) -> Result<SkipDims> {
+    let (xd, wd, gd) = (x.dims(), wb.dims(), g.dims());
+    if xd.len() != 3 || wd.len() != 2 || gd.len() != 2 || wd[1] != xd[2] + 1 || gd[0] != xd[0] || gd[1] != wd[0] {
+        candle_core::bail!("voxel skip: x {xd:?}, wb {wd:?}, g {gd:?}; want [R, P, f], [k, f + 1], [R, k]");
+    }
+    if !SKIP_WIDTHS.contains(&wd[0]) {
+        candle_core::bail!("voxel skip: width {} is not one of {SKIP_WIDTHS:?}", wd[0]);
+    }
+    Ok(SkipDims { p: xd[1], f: xd[2], k: wd[0] })
+}
+
+impl CustomOp3 for VoxelSkip {
+    fn name(&self) -> &'static str {
+        "nbagent-voxel-skip"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = skip_dims(l1, l2, l3)?;
+        let shape = Shape::from((l1.dims()[0], d.p));
+        let out = match s1.dtype() {
+            DType::F32 => {
+                CpuStorage::F32(skip_fwd(slice::<f32>(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, &d, self.slope as f32))
+            }
+            DType::F64 => {
+                CpuStorage::F64(skip_fwd(slice::<f64>(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, &d, self.slope))
+            }
+            dt => candle_core::bail!("voxel skip: dtype {dt:?}"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        wb: &Tensor,
+        g: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let d = skip_dims(x.layout(), wb.layout(), g.layout())?;
+        let dev = x.device().clone();
+        let grad = grad.contiguous()?;
+        // the voxels are data in training: no dx unless they are tracked (the gradient checks)
+        let with_dx = x.track_op();
+        macro_rules! run {
+            ($t:ty, $slope:expr) => {{
+                let (dx, dwb, dg) =
+                    skip_bwd::<$t>(&to_vec(x)?, &to_vec(wb)?, &to_vec(g)?, &to_vec(&grad)?, &d, $slope, with_dx);
+                (
+                    dx.map(|dx| Tensor::from_vec(dx, x.shape(), &dev)).transpose()?,
+                    Tensor::from_vec(dwb, wb.shape(), &dev)?,
+                    Tensor::from_vec(dg, g.shape(), &dev)?,
+                )
+            }};
+        }
+        let (dx, dwb, dg) = match x.dtype() {
+            DType::F32 => run!(f32, self.slope as f32),
+            DType::F64 => run!(f64, self.slope),
+            dt => candle_core::bail!("voxel skip bwd: dtype {dt:?}"),
+        };
+        Ok((dx, Some(dwb), Some(dg)))
+    }
+}
+
+/// `out [R, P] = sum_j g[r, j] * leaky_relu(w[j] . x[r, v] + b[j], slope)` for `x [R, P, f]`,
+/// `wb [k, f + 1]` (`[w | b]`) and `g [R, k]`, with its backward.
+pub fn voxel_skip(x: &Tensor, wb: &Tensor, g: &Tensor, slope: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(&wb.contiguous()?, &g.contiguous()?, VoxelSkip { slope })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -548,5 +876,16 @@ mod tests {
         let a = x.narrow(2, 0, 128).unwrap();
         let g = x.narrow(2, 128, 128).unwrap();
         close(&geglu(&x).unwrap(), &a.mul(&g.gelu_erf().unwrap()).unwrap(), 1e-5);
+        // the voxel skip against its composition: [R, P, f] x [k, f] -> lrelu -> [R, P, k] x [R, k, 1]
+        let (r, p, f, k) = (70, 64, 10, 16);
+        let x = Tensor::randn(0f32, 1.0, (r, p, f), &dev).unwrap();
+        let w = Tensor::randn(0f32, 0.5, (k, f), &dev).unwrap();
+        let b = Tensor::randn(0f32, 0.5, (k, 1), &dev).unwrap();
+        let g = Tensor::randn(0f32, 1.0, (r, k), &dev).unwrap();
+        let wb = Tensor::cat(&[&w, &b], 1).unwrap();
+        let h = x.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b.squeeze(1).unwrap()).unwrap();
+        let a = candle_nn::ops::leaky_relu(&h, 0.02).unwrap();
+        let want = a.matmul(&g.unsqueeze(2).unwrap()).unwrap().squeeze(2).unwrap();
+        close(&voxel_skip(&x, &wb, &g, 0.02).unwrap(), &want, 1e-4);
     }
 }

@@ -22,6 +22,10 @@ impl Linear {
         &self.weight
     }
 
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+
     /// A bias-free layer over a given weight (e.g. stacked projections).
     pub fn from_weight(weight: Tensor) -> Linear {
         Linear { weight, bias: None }
@@ -351,6 +355,19 @@ mod tests {
                 Ok(Box::new(move |x: &Tensor| att.forward_coded(x, &ctx, Some(&codes))))
             },
             &[2, 3, 4],
+        );
+    }
+
+    #[test]
+    fn fused_voxel_skip_gradients_are_right() {
+        // all three inputs: the voxels (as the input), [w | b] and the gate as variables
+        grad_check(
+            &|vb| {
+                let wb = vb.get_with_hints((4, 5), "wb", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
+                let g = vb.get_with_hints((6, 4), "g", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
+                Ok(Box::new(move |x: &Tensor| crate::model::fused::voxel_skip(x, &wb, &g, 0.02)))
+            },
+            &[6, 7, 4],
         );
     }
 

@@ -12,6 +12,8 @@
 //! (PerAct: Conv3d k1 to 64 channels, then Conv3d k5 s5), the translation head is a linear map
 //! from each decoded token (with a skip from its patch token) to its `p^3` voxel logits
 //! (PerAct: Conv3d upsampling, trilinear, fusion with the full-resolution features, Conv3d k1),
+//! plus, with `voxel_skip = k`, a per-voxel term: `k` features of each voxel's own channels
+//! (linear + leaky ReLU, PerAct's `d0`) weighed by a gate from its token's decoded features,
 //! and the pooled head uses max pools over those token features and the latents instead of
 //! spatial soft-argmax features.
 //!
@@ -205,6 +207,9 @@ pub struct PerceiverIO {
     decoder_norm_ctx: LayerNorm,
     decoder: Attention,
     trans: Linear,
+    /// PerAct's `d0` skip (`voxel_skip` channels): each voxel's own features, weighed into its
+    /// translation logit by a gate from its token's decoded features.
+    skip: Option<(Linear, Linear)>,
     pooled_norm: LayerNorm,
     pooled_hidden: Linear,
     pooled_out: Linear,
@@ -255,9 +260,9 @@ impl PerceiverIO {
             lang: linear(cfg.lang_dim, td, vb.pp("lang"))?,
             pos: vb.get_with_hints((1, seq, td), "pos", init)?,
             pos_fixed: if cfg.fourier_positions {
-                fourier_positions(cfg, vb.device())?
+                fourier_positions(cfg, vb.device())?.to_dtype(vb.dtype())?
             } else {
-                Tensor::zeros((1, seq, td), candle_core::DType::F32, vb.device())?
+                Tensor::zeros((1, seq, td), vb.dtype(), vb.device())?
             },
             latents,
             cross: lora(cross, "cross_attn")?,
@@ -266,6 +271,10 @@ impl PerceiverIO {
             decoder_norm_ctx: LayerNorm::new(cfg.latent_dim, vb.pp("decoder.norm_ctx"))?,
             decoder,
             trans: linear(td + td / 2, p * p * p, vb.pp("trans"))?,
+            skip: match cfg.voxel_skip {
+                0 => None,
+                k => Some((linear(CHANNELS, k, vb.pp("skip.voxel"))?, linear(td + td / 2, k, vb.pp("skip.gate"))?)),
+            },
             pooled_norm: LayerNorm::new(td + td / 2 + cfg.latent_dim, vb.pp("pooled.norm"))?,
             pooled_hidden: linear(td + td / 2 + cfg.latent_dim, 64, vb.pp("pooled.hidden"))?,
             pooled_out: linear(64, 3 * ROTATION_BINS + 4, vb.pp("pooled.out"))?,
@@ -333,12 +342,18 @@ impl PerceiverIO {
         // translation: each token's p^3 voxel logits from its decoded features and its patch token,
         // unpatchified to the grid: [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
         let u = Tensor::cat(&[&dec, &vox_tokens], D::Minus1)?;
-        let translation = self
-            .trans
-            .forward(&u)?
-            .reshape(vec![b, q, q, q, p, p, p])?
-            .permute(vec![0, 1, 4, 2, 5, 3, 6])?
-            .reshape((b, n * n * n))?;
+        let mut logits = self.trans.forward(&u)?;
+        if let Some((voxel, gate)) = &self.skip {
+            // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`fused::voxel_skip`)
+            let bias = voxel.bias().ok_or_else(|| candle_core::Error::Msg("skip.voxel has no bias".into()))?;
+            let wb = Tensor::cat(&[voxel.weight(), &bias.unsqueeze(1)?], 1)?;
+            let g = gate.forward(&u)?.reshape((b * t, c.voxel_skip))?;
+            let x = patches.reshape((b * t, p * p * p, f))?;
+            let s = super::fused::voxel_skip(&x, &wb, &g, LRELU)?.reshape((b, t, p * p * p))?;
+            logits = (logits + s)?;
+        }
+        let translation =
+            logits.reshape(vec![b, q, q, q, p, p, p])?.permute(vec![0, 1, 4, 2, 5, 3, 6])?.reshape((b, n * n * n))?;
         // pooled features: max over tokens and over latents
         let pooled = self.pooled_norm.forward(&Tensor::cat(&[&u.max(1)?, &x.max(1)?], D::Minus1)?)?;
         let out = self.pooled_out.forward(&lrelu(&self.pooled_hidden.forward(&pooled)?)?)?;
@@ -426,6 +441,66 @@ mod tests {
                 assert!(d > 1e-3, "tokens {a} and {b} share a position code");
             }
         }
+    }
+
+    /// The whole tiny model in f64: the translation loss's gradient with respect to the voxel
+    /// skip, the head and the patch layer against central differences, and the skip carries a
+    /// voxel's own contents to its own logit only.
+    #[test]
+    fn voxel_skip_gradients_are_right_and_local() {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::tiny();
+        assert!(cfg.voxel_skip > 0);
+        let map = VarMap::new();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+        let (v, p, l, t) = batch(&cfg, 2, &dev);
+        let (v, p, l) =
+            (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        let loss_of = |m: &PerceiverIO| q_loss_parts(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap()[0].clone();
+        let grads = loss_of(&m).backward().unwrap();
+        let vars: Vec<(String, candle_core::Var)> =
+            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let h = 1e-6;
+        let mut checked = 0;
+        for (name, var) in
+            vars.iter().filter(|(n, _)| n.starts_with("skip.") || n == "trans.weight" || n == "patch.weight")
+        {
+            let g: Vec<f64> = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let shape = var.as_tensor().shape().clone();
+            for i in (0..base.len()).step_by((base.len() / 4).max(1)) {
+                let at = |d: f64| {
+                    let mut x = base.clone();
+                    x[i] += d;
+                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
+                    loss_of(&m).to_scalar::<f64>().unwrap()
+                };
+                let numeric = (at(h) - at(-h)) / (2.0 * h);
+                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
+                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
+                checked += 1;
+            }
+        }
+        assert!(checked >= 20, "{checked} entries checked");
+        // with the patch embedding zeroed, the voxels reach the logits through the skip alone:
+        // changing voxel (1, 2, 3) moves its own logit and no other
+        let patch = &vars.iter().find(|(n, _)| n == "patch.weight").unwrap().1;
+        patch.set(&patch.as_tensor().zeros_like().unwrap()).unwrap();
+        let n = cfg.grid;
+        let idx = (n + 2) * n + 3;
+        let logits = |v: &Tensor| -> Vec<f64> {
+            m.forward(v, &p, &l, None).unwrap().translation.get(0).unwrap().to_vec1().unwrap()
+        };
+        let before = logits(&v);
+        let mut flat: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
+        for c in 0..CHANNELS {
+            flat[c * n * n * n + idx] += 3.0;
+        }
+        let after = logits(&Tensor::from_vec(flat, v.shape(), &dev).unwrap());
+        let own = (after[idx] - before[idx]).abs();
+        let others = (0..before.len()).filter(|&j| j != idx).map(|j| (after[j] - before[j]).abs()).fold(0.0, f64::max);
+        assert!(own > 1e-6 && others == 0.0, "own logit moved {own}, another {others}");
     }
 
     #[test]
@@ -568,7 +643,17 @@ mod tests {
             .map(String::from),
         );
         want.extend(block("self_attn0", false));
-        want.extend(["trans.bias", "trans.weight"].map(String::from));
+        want.extend(
+            [
+                "skip.gate.bias",
+                "skip.gate.weight",
+                "skip.voxel.bias",
+                "skip.voxel.weight",
+                "trans.bias",
+                "trans.weight",
+            ]
+            .map(String::from),
+        );
         want.sort();
         assert_eq!(names, want);
     }
