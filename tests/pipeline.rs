@@ -116,6 +116,9 @@ fn demos_stages_eval_and_report() {
     }
     let out = ok(nbagent(&["report", "--runs", "runs/nbagent", "runs/er", "--out", "runs/report"], dir));
     assert!(out.contains("| nbagent |") && out.contains("| er |"), "{out}");
+    // the compute table: one row per run, with its setting and seed
+    let compute = out.split("Compute per run:").nth(1).expect("a compute table");
+    assert!(compute.contains("| nbagent | ") && compute.contains("| er | "), "{compute}");
     assert!(dir.join("runs/report/report.csv").is_file());
     // one checkpoint re-evaluated, with a GIF
     let out = ok(nbagent(

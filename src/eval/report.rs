@@ -180,6 +180,43 @@ pub fn stage_plot(x: &Metrics, path: &Path) -> Result<()> {
     Ok(())
 }
 
+/// The paper's compute table over runs: trainable parameters (the first stage's, then the mean of
+/// the later stages'), storage (one checkpoint's weights, the replay memory's episodes) and
+/// training time per 100 iterations, one row per run.
+pub fn compute_table(runs: &[Results]) -> String {
+    let mut md = String::from(
+        "\nCompute per run:\n\n| method | setting | seed | trainable (first stage) | trainable (later stages, mean) | \
+         total | checkpoint MB | memory MB | s / 100 it | training s | evaluation s |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let mut order: Vec<&Results> = runs.iter().collect();
+    order.sort_by(|a, b| (&a.setting, &a.method, a.seed).cmp(&(&b.setting, &b.method, b.seed)));
+    for r in order {
+        let c = &r.compute;
+        let later = &c.trainable_params.get(1..).unwrap_or_default();
+        let later = if later.is_empty() {
+            "-".to_string()
+        } else {
+            format!("{:.0}", later.iter().sum::<usize>() as f64 / later.len() as f64)
+        };
+        md.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.0} | {:.0} |\n",
+            r.method,
+            r.setting,
+            r.seed,
+            c.trainable_params.first().map(|n| n.to_string()).unwrap_or_else(|| "-".into()),
+            later,
+            c.total_params,
+            c.checkpoint_bytes as f64 / 1e6,
+            c.memory_bytes as f64 / 1e6,
+            c.seconds_per_100_iterations,
+            c.train_seconds,
+            c.eval_seconds
+        ));
+    }
+    md
+}
+
 /// The paper's comparison table over runs: one row per method, one column group per setting
 /// (Base / Novel / All / Avg / For), and the per-skill table of each run's last stage.
 pub fn comparison(runs: &[Results]) -> (String, String) {
@@ -232,6 +269,7 @@ pub fn comparison(runs: &[Results]) -> (String, String) {
             x.forgetting.map(|v| format!("{v:.2}")).unwrap_or_default()
         ));
     }
+    md.push_str(&compute_table(runs));
     md.push_str("\nPer skill, after the last stage (success %):\n\n");
     for s in &settings {
         let rs: Vec<&Results> = runs.iter().filter(|r| &r.setting == s).collect();
