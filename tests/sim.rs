@@ -378,3 +378,54 @@ fn kitchen_experts_survive_32_cubed_quantisation() {
     }
     assert!(report.iter().all(|&(_, ok)| ok >= 10), "quantised expert successes of 12: {report:?}");
 }
+
+/// A compliant part (a broom's bristles) passes through fixed geometry but not through movable
+/// things: dropped on the table it falls through it; dropped on a resting box it lands on the box.
+/// The executor's path check agrees with the simulation: the bristles do not block a path into
+/// the table.
+#[test]
+fn compliant_parts_pass_fixed_geometry_only() {
+    let cfg = SimConfig::default_preset();
+    let mut world = World::new(&cfg);
+    let half = 0.02;
+    let compliant_cube = |world: &mut World, name: &str, at: Vector| {
+        let b = world.add_body(RigidBodyBuilder::dynamic().pose(Pose::from_translation(at)));
+        world.add_compliant_part(b, name, ColliderBuilder::cuboid(half, half, half).density(300.0), [200, 200, 100]);
+        b
+    };
+    let free = compliant_cube(&mut world, "free", Vector::new(0.3, -0.2, TABLE_TOP_Z + 0.05));
+    let base = add_box(&mut world, "base", Vector::new(0.3, 0.2, TABLE_TOP_Z + half), Vector::splat(half), false);
+    let on_box = compliant_cube(&mut world, "on_box", Vector::new(0.3, 0.2, TABLE_TOP_Z + 4.0 * half));
+    for _ in 0..120 {
+        world.step();
+    }
+    let z_free = world.body_pose(free).translation.z;
+    assert!(z_free < TABLE_TOP_Z - half, "the compliant cube fell through the table: z {z_free}");
+    let z_base = world.body_pose(base).translation.z;
+    let z_on = world.body_pose(on_box).translation.z;
+    assert!((z_on - (z_base + 2.0 * half)).abs() < 0.005, "it rests on the box: {z_on} vs box {z_base}");
+    // held by the gripper (picked off a box), the compliant cube does not block a path that
+    // takes it 5 mm into the table: the executor's check follows the simulation's groups
+    let mut w2 = World::new(&cfg);
+    add_box(&mut w2, "support", Vector::new(0.3, 0.0, TABLE_TOP_Z + half), Vector::splat(half), false);
+    let held = compliant_cube(&mut w2, "held", Vector::new(0.3, 0.0, TABLE_TOP_Z + 3.0 * half + 0.002));
+    w2.graspable.push(held);
+    for _ in 0..30 {
+        w2.step();
+    }
+    let z0 = w2.body_pose(held).translation.z;
+    let grasp = Vector::new(0.3, 0.0, z0 + 0.01);
+    run(&mut w2, KeyframeAction::new(grasp + Vector::new(0.0, 0.0, 0.12), top_down(0.0), true, false));
+    run(&mut w2, KeyframeAction::new(grasp, top_down(0.0), true, false));
+    run(&mut w2, KeyframeAction::new(grasp, top_down(0.0), false, false));
+    assert!(w2.gripper.is_grasping(held), "the compliant cube is held");
+    let over = Vector::new(0.3, -0.15, grasp.z + 0.1);
+    run(&mut w2, KeyframeAction::new(over, top_down(0.0), false, false));
+    let tcp_above_cube = over.z - w2.body_pose(held).translation.z;
+    let down = Vector::new(0.3, -0.15, TABLE_TOP_Z + half - 0.005 + tcp_above_cube);
+    let r =
+        Executor::execute(&mut w2, &KeyframeAction::new(down, top_down(0.0), false, false), &mut |_| Control::Continue);
+    assert!(r.is_ok(), "the held compliant cube does not block the path: {r:?}");
+    let z = w2.body_pose(held).translation.z;
+    assert!(z < TABLE_TOP_Z + half - 0.003, "and it went into the table: z {z}");
+}

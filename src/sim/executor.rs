@@ -185,17 +185,19 @@ impl<'a> PathChecker<'a> {
     }
 
     fn hits_at(&self, pose: &Pose) -> Vec<ColliderHandle> {
-        let mut filter =
-            if self.fixed_only { QueryFilter::only_fixed() } else { QueryFilter::default() }.exclude_sensors();
         let excluded = &self.excluded_bodies;
         let pred = |_h: ColliderHandle, c: &Collider| c.parent().is_none_or(|p| !excluded.contains(&p));
-        filter = filter.predicate(&pred);
-        let qp = self.world.physics.query_pipeline_with_filter(filter);
         let mut out = Vec::new();
         for (local, ch) in &self.moving {
             let Some(c) = self.world.physics.colliders.get(*ch) else {
                 continue;
             };
+            // what the simulation lets this collider touch (compliant parts pass fixed geometry)
+            let filter = if self.fixed_only { QueryFilter::only_fixed() } else { QueryFilter::default() }
+                .exclude_sensors()
+                .groups(c.collision_groups())
+                .predicate(&pred);
+            let qp = self.world.physics.query_pipeline_with_filter(filter);
             for (hit, _) in qp.intersect_shape(*pose * *local, c.shape()) {
                 if !out.contains(&hit) {
                     out.push(hit);

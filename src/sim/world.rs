@@ -36,6 +36,8 @@ pub struct World {
 
 /// Colours used by the scene itself.
 pub const TABLE_COLOR: [u8; 3] = [170, 130, 90];
+/// The collision group of compliant parts ([`World::add_compliant_part`]).
+pub const COMPLIANT: Group = Group::GROUP_32;
 pub const FLOOR_COLOR: [u8; 3] = [95, 95, 105];
 
 impl World {
@@ -99,6 +101,20 @@ impl World {
     }
 
     /// Add a visible collider to `body`; returns its segmentation id.
+    /// A part that bends instead of colliding with fixed geometry (the table, walls): it is in
+    /// the [`COMPLIANT`] group, which fixed colliders filter out, and touches every movable body.
+    pub fn add_compliant_part(
+        &mut self,
+        body: RigidBodyHandle,
+        name: &str,
+        collider: impl Into<Collider>,
+        color: [u8; 3],
+    ) -> PartId {
+        let mut collider: Collider = collider.into();
+        collider.set_collision_groups(InteractionGroups::all().with_memberships(COMPLIANT));
+        self.add_part(body, name, collider, color)
+    }
+
     pub fn add_part(
         &mut self,
         body: RigidBodyHandle,
@@ -109,6 +125,10 @@ impl World {
         let mut collider: Collider = collider.into();
         let id = (self.parts.len() + 1) as PartId;
         collider.user_data = id as u128;
+        // fixed geometry never meets compliant parts (a broom's bristles brush along the table)
+        if self.physics.bodies.get(body).is_some_and(|b| b.is_fixed()) {
+            collider.set_collision_groups(InteractionGroups::all().with_filter(Group::ALL.difference(COMPLIANT)));
+        }
         let mesh = Mesh::of_shape(collider.shape());
         let handle = self.physics.insert_collider(collider, Some(body));
         self.parts.push(Part { name: name.to_string(), color, body, collider: handle, mesh });
