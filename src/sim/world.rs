@@ -100,7 +100,6 @@ impl World {
         self.physics.insert_body(body)
     }
 
-    /// Add a visible collider to `body`; returns its segmentation id.
     /// A part that bends instead of colliding with fixed geometry (the table, walls): it is in
     /// the [`COMPLIANT`] group, which fixed colliders filter out, and touches every movable body.
     pub fn add_compliant_part(
@@ -115,6 +114,7 @@ impl World {
         self.add_part(body, name, collider, color)
     }
 
+    /// Add a visible collider to `body`; returns its segmentation id.
     pub fn add_part(
         &mut self,
         body: RigidBodyHandle,
