@@ -629,58 +629,20 @@ fn skip_bwd_rows<T: Real, const K: usize>(
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn skip_fwd_rows_avx2<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], d: &SkipDims, slope: T) {
-    skip_fwd_rows::<T, K>(x, wt, g, o, d, slope)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-unsafe fn skip_bwd_rows_avx2<T: Real, const K: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    go: &[T],
-    dx: Option<&mut [T]>,
-    dg: &mut [T],
-    dwt: &mut [T],
-    d: &SkipDims,
-    slope: T,
-) {
-    skip_bwd_rows::<T, K>(x, wt, g, go, dx, dg, dwt, d, slope)
-}
-
-fn skip_fwd_chunk<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], d: &SkipDims, slope: T) {
+/// `f()` compiled for AVX2 + FMA where the CPU has them (the inlined row kernels vectorise 8-wide),
+/// as [`each_row_best`] does for the row ops.
+#[inline(always)]
+fn best<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        unsafe fn in_avx2<R>(f: impl FnOnce() -> R) -> R {
+            f()
+        }
         // SAFETY: the CPU has AVX2 and FMA (checked).
-        unsafe { skip_fwd_rows_avx2::<T, K>(x, wt, g, o, d, slope) };
-        return;
+        return unsafe { in_avx2(f) };
     }
-    skip_fwd_rows::<T, K>(x, wt, g, o, d, slope)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn skip_bwd_chunk<T: Real, const K: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    go: &[T],
-    dx: Option<&mut [T]>,
-    dg: &mut [T],
-    dwt: &mut [T],
-    d: &SkipDims,
-    slope: T,
-) {
-    #[cfg(target_arch = "x86_64")]
-    if has_avx2() {
-        // SAFETY: the CPU has AVX2 and FMA (checked).
-        unsafe { skip_bwd_rows_avx2::<T, K>(x, wt, g, go, dx, dg, dwt, d, slope) };
-        return;
-    }
-    skip_bwd_rows::<T, K>(x, wt, g, go, dx, dg, dwt, d, slope)
+    f()
 }
 
 /// Calls `$f::<T, K>($args)` for the run-time width `$k` (one of [`SKIP_WIDTHS`]).
@@ -701,7 +663,8 @@ fn skip_fwd<T: Real>(x: &[T], wb: &[T], g: &[T], d: &SkipDims, slope: T) -> Vec<
     let SkipDims { p, f, k } = *d;
     let wt = skip_transpose(wb, d);
     let mut out = vec![T::zero(); x.len() / f];
-    let chunk = |(o, (xc, gc)): (&mut [T], (&[T], &[T]))| by_width!(k, skip_fwd_chunk, T, xc, &wt, gc, o, d, slope);
+    let chunk =
+        |(o, (xc, gc)): (&mut [T], (&[T], &[T]))| best(|| by_width!(k, skip_fwd_rows, T, xc, &wt, gc, o, d, slope));
     let (co, cx, cg) = (SKIP_ROWS * p, SKIP_ROWS * p * f, SKIP_ROWS * k);
     if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
         out.par_chunks_mut(co).zip(x.par_chunks(cx).zip(g.par_chunks(cg))).for_each(chunk);
@@ -733,7 +696,7 @@ fn skip_bwd<T: Real>(
         let rows = dgc.len() / k;
         let (xc, gc) = (&x[i * cx..i * cx + rows * p * f], &g[i * cg..i * cg + rows * k]);
         let goc = &go[i * co..i * co + rows * p];
-        by_width!(k, skip_bwd_chunk, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope);
+        best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope));
         dwt
     };
     let par = x.len() >= PAR_MIN && rayon::current_num_threads() > 1;
