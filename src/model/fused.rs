@@ -12,7 +12,7 @@ use candle_core::{
 use rayon::prelude::*;
 
 /// Rows at or above this many elements in all are split across threads.
-const PAR_MIN: usize = 1 << 15;
+pub(crate) const PAR_MIN: usize = 1 << 15;
 
 pub trait Real: num_traits::Float + candle_core::WithDType + Send + Sync {
     fn erf(self) -> Self;
@@ -67,7 +67,7 @@ impl Real for f64 {
 /// Sum of `f(i)` for `i` in `0..n` in 8 interleaved partial sums (a fixed order, so the bits are
 /// fixed too): a plain `+=` chain is one long dependency that neither vectorises nor pipelines.
 #[inline(always)]
-fn sum8<T: Real>(n: usize, f: impl Fn(usize) -> T) -> T {
+pub(crate) fn sum8<T: Real>(n: usize, f: impl Fn(usize) -> T) -> T {
     let mut acc = [T::zero(); 8];
     let full = n / 8 * 8;
     let mut i = 0;
@@ -86,7 +86,7 @@ fn sum8<T: Real>(n: usize, f: impl Fn(usize) -> T) -> T {
 
 /// Max of a slice in 8 lanes.
 #[inline(always)]
-fn max8<T: Real>(v: &[T]) -> T {
+pub(crate) fn max8<T: Real>(v: &[T]) -> T {
     let mut acc = [T::neg_infinity(); 8];
     let chunks = v.chunks_exact(8);
     let rem = chunks.remainder();
@@ -102,7 +102,7 @@ fn max8<T: Real>(v: &[T]) -> T {
     m
 }
 
-fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
+pub(crate) fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     let (a, b) =
         l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op on a non-contiguous tensor".into()))?;
     Ok(&s.as_slice::<T>()?[a..b])
@@ -632,7 +632,7 @@ fn skip_bwd_rows<T: Real, const K: usize>(
 /// `f()` compiled for AVX2 + FMA where the CPU has them (the inlined row kernels vectorise 8-wide),
 /// as [`each_row_best`] does for the row ops.
 #[inline(always)]
-fn best<R>(f: impl FnOnce() -> R) -> R {
+pub(crate) fn best<R>(f: impl FnOnce() -> R) -> R {
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         #[target_feature(enable = "avx2,fma")]

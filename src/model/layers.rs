@@ -180,48 +180,32 @@ impl Attention {
                 None => Ok(y),
             }
         };
-        let (b, n, _) = queries.dims3()?;
-        let (b2, m, _) = context.dims3()?;
+        let (b, _, _) = queries.dims3()?;
+        let (b2, _, _) = context.dims3()?;
         if b != b2 {
             candle_core::bail!("attention: batch {b} of queries vs {b2} of context");
         }
         let (h, d) = (self.heads, self.dim_head);
-        let split =
-            |t: Tensor, len: usize| -> Result<Tensor> { t.reshape((b, len, h, d))?.transpose(1, 2)?.contiguous() };
-        let scale = (d as f64).powf(-0.5);
-        let inner = h * d;
-        // k and v (and q in self-attention) in one matmul over the stacked weights: one pass over
-        // the input and one gradient into it instead of two or three
-        let (q, k, v) = if queries.id() == context.id() {
+        // q, k and v (k and v in cross-attention) in one matmul over the stacked weights: one
+        // pass over the input and one gradient into it; the fused attention reads the heads in
+        // place from the stacked projection (`attn.rs`). SEP's LoRA adds to the stacked columns.
+        let out = if queries.id() == context.id() {
             let w = Tensor::cat(&[self.to_q.weight(), self.to_k.weight(), self.to_v.weight()], 0)?;
-            let qkv = Linear::from_weight(w).forward(queries)?;
-            let mut q = qkv.narrow(2, 0, inner)?;
-            let mut k = qkv.narrow(2, inner, inner)?;
-            let mut v = qkv.narrow(2, 2 * inner, inner)?;
+            let mut qkv = Linear::from_weight(w).forward(queries)?;
             if let Some((l, c)) = lora {
-                q = (q + l.q.forward(queries, c)?)?;
-                k = (k + l.k.forward(queries, c)?)?;
-                v = (v + l.v.forward(queries, c)?)?;
+                let delta =
+                    Tensor::cat(&[l.q.forward(queries, c)?, l.k.forward(queries, c)?, l.v.forward(queries, c)?], 2)?;
+                qkv = (qkv + delta)?;
             }
-            (q, k, v)
+            super::attn::self_attention(&qkv, h, d)?
         } else {
             let w = Tensor::cat(&[self.to_k.weight(), self.to_v.weight()], 0)?;
-            let kv = Linear::from_weight(w).forward(context)?;
-            let mut k = kv.narrow(2, 0, inner)?;
-            let mut v = kv.narrow(2, inner, inner)?;
+            let mut kv = Linear::from_weight(w).forward(context)?;
             if let Some((l, c)) = lora {
-                k = (k + l.k.forward(context, c)?)?;
-                v = (v + l.v.forward(context, c)?)?;
+                kv = (kv + Tensor::cat(&[l.k.forward(context, c)?, l.v.forward(context, c)?], 2)?)?;
             }
-            (proj(&self.to_q, queries, |l| &l.q)?, k, v)
+            super::attn::cross_attention(&proj(&self.to_q, queries, |l| &l.q)?, &kv, h, d)?
         };
-        // the scale on q (n x d) rather than on the scores (n x m)
-        let q = split((q * scale)?, n)?;
-        let k = split(k, m)?;
-        let v = split(v, m)?;
-        let att = q.matmul(&k.t()?)?;
-        let att = super::fused::softmax_last(&att)?;
-        let out = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, h * d))?;
         proj(&self.to_out, &out, |l| &l.o)
     }
 }
@@ -369,6 +353,39 @@ mod tests {
             },
             &[6, 7, 4],
         );
+    }
+
+    /// The vendored candle-core's backward (`GradStore::accumulate`) stores a first gradient as it
+    /// is and makes strided ones contiguous: a variable reached through a transpose, a broadcast,
+    /// a gather (whose backward scatter-adds into the sum) and twice directly still gets the sum
+    /// of all its paths' gradients.
+    #[test]
+    fn backward_sums_every_path_including_strided_ones() {
+        let dev = Device::Cpu;
+        let x = Var::from_tensor(&Tensor::new(&[[1.0f64, 2.0, 3.0], [4.0, 5.0, 6.0]], &dev).unwrap()).unwrap();
+        let xt = x.as_tensor();
+        let w = Tensor::new(&[[1.0f64, -1.0], [0.5, 2.0], [3.0, 0.0]], &dev).unwrap();
+        // sum(x^T^T w) + sum(2 x) + sum(x * x) + sum(gather rows [1, 1] of x) + sum(broadcast of x's row 0)
+        let idx = Tensor::new(&[1u32, 1], &dev).unwrap();
+        let row0 = xt.narrow(0, 0, 1).unwrap().broadcast_as((4, 3)).unwrap();
+        let loss = (xt.t().unwrap().t().unwrap().matmul(&w).unwrap().sum_all().unwrap()
+            + (xt * 2.0).unwrap().sum_all().unwrap()
+            + xt.sqr().unwrap().sum_all().unwrap()
+            + xt.index_select(&idx, 0).unwrap().sum_all().unwrap()
+            + row0.sum_all().unwrap())
+        .unwrap();
+        let g: Vec<Vec<f64>> = loss.backward().unwrap().get(xt).unwrap().to_vec2().unwrap();
+        let x0: Vec<Vec<f64>> = xt.to_vec2().unwrap();
+        for i in 0..2 {
+            for j in 0..3 {
+                let want = (w.get(j).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap())
+                    + 2.0
+                    + 2.0 * x0[i][j]
+                    + if i == 1 { 2.0 } else { 0.0 }
+                    + if i == 0 { 4.0 } else { 0.0 };
+                assert!((g[i][j] - want).abs() < 1e-12, "d/dx[{i}][{j}] = {} want {want}", g[i][j]);
+            }
+        }
     }
 
     /// Why `LayerNorm` is ours: candle's fused one gives its weight no gradient, silently.

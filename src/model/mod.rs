@@ -1,6 +1,7 @@
 //! candle modules of the policy (PerceiverIO with SEP, Q heads, NeRF head), built from layers
 //! whose gradients are checked against finite differences.
 
+pub mod attn;
 pub mod fused;
 pub mod init;
 pub mod layers;
