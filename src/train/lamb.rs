@@ -4,11 +4,9 @@
 //! eps 1e-6, weight decay 1e-6. candle-nn has no LAMB, and its AdamW hides its moments, which a
 //! checkpoint must hold: here they are public, in variable-name order.
 
-use crate::model::fused::Real;
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Result, Tensor, Var};
+use candle_core::{Result, Tensor, Var};
 use candle_nn::VarMap;
-use rayon::prelude::*;
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LambConfig {
@@ -65,10 +63,7 @@ impl Lamb {
     pub fn grad_norm(grads: &[Option<Tensor>]) -> Result<f64> {
         let mut sq = 0f64;
         for g in grads.iter().flatten() {
-            sq += match g.dtype() {
-                DType::F64 => sum_sq(&g.flatten_all()?.to_vec1::<f64>()?),
-                _ => sum_sq(&g.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?),
-            };
+            sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         }
         Ok(sq.sqrt())
     }
@@ -81,9 +76,6 @@ impl Lamb {
     }
 
     /// As [`Lamb::step`], with the gradients given in `params` order (`None`: no gradient).
-    ///
-    /// Each variable's update is one pass over host slices ([`lamb_update`]) instead of a dozen
-    /// candle ops, each with its own allocation and pass over memory (it was 7% of a step).
     pub fn step_with(&mut self, grads: &[Option<Tensor>], lr: f64, clip: f64) -> Result<f64> {
         if grads.len() != self.params.len() {
             candle_core::bail!("{} gradients for {} parameters", grads.len(), self.params.len());
@@ -91,129 +83,26 @@ impl Lamb {
         let norm = Self::grad_norm(grads)?;
         let scale = if clip > 0.0 && norm > clip { clip / (norm + 1e-6) } else { 1.0 };
         let c = self.cfg;
-        // variables are independent: split over rayon's threads (each update's bits do not depend
-        // on which thread runs it)
-        self.params.par_iter_mut().zip(grads.par_iter()).try_for_each(|((name, var, m, v), g)| -> Result<()> {
-            let Some(g) = g else { return Ok(()) };
+        for ((_, var, m, v), g) in self.params.iter_mut().zip(grads) {
+            let Some(g) = g else { continue };
+            let g = if scale != 1.0 { (g * scale)? } else { g.clone() };
+            let g = &g;
+            *m = ((&*m * c.beta1)? + (g * (1.0 - c.beta1))?)?;
+            *v = ((&*v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
             let w = var.as_tensor();
-            if g.shape() != w.shape() {
-                candle_core::bail!("{name}: gradient of shape {:?} for a variable of {:?}", g.shape(), w.shape());
+            let mut step = m.div(&(v.sqrt()? + c.eps)?)?;
+            if c.weight_decay != 0.0 {
+                step = (step + (w * c.weight_decay)?)?;
             }
-            let (new_w, new_m, new_v) = match w.dtype() {
-                DType::F32 => update_tensors::<f32>(w, g, m, v, scale, &c, lr)?,
-                DType::F64 => update_tensors::<f64>(w, g, m, v, scale, &c, lr)?,
-                dt => candle_core::bail!("{name}: LAMB on {dt:?}"),
-            };
-            *m = new_m;
-            *v = new_v;
-            var.set(&new_w)
-        })?;
+            let w_norm =
+                w.sqr()?.sum_all()?.sqrt()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?.clamp(0.0, 10.0);
+            let s_norm = step.sqr()?.sum_all()?.sqrt()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            let trust = if w_norm == 0.0 || s_norm == 0.0 { 1.0 } else { w_norm / s_norm };
+            var.set(&(w - (step * (lr * trust))?)?)?;
+        }
         self.steps += 1;
         Ok(norm)
     }
-}
-
-fn sum_sq<T: Real>(x: &[T]) -> f64 {
-    x.iter().map(|&a| <T as candle_core::WithDType>::to_f64(a).powi(2)).sum()
-}
-
-fn update_tensors<T: Real>(
-    w: &Tensor,
-    g: &Tensor,
-    m: &Tensor,
-    v: &Tensor,
-    scale: f64,
-    c: &LambConfig,
-    lr: f64,
-) -> Result<(Tensor, Tensor, Tensor)> {
-    let host = |t: &Tensor| -> Result<Vec<T>> { t.flatten_all()?.to_dtype(T::DTYPE)?.to_vec1::<T>() };
-    let (wv, gv) = (host(w)?, host(g)?);
-    let (mut mv, mut vv) = (host(m)?, host(v)?);
-    let out = lamb_update(&wv, &gv, &mut mv, &mut vv, scale, c, lr);
-    let shape = w.shape().clone();
-    let dev = w.device();
-    Ok((
-        Tensor::from_vec(out, shape.clone(), dev)?,
-        Tensor::from_vec(mv, shape.clone(), dev)?,
-        Tensor::from_vec(vv, shape, dev)?,
-    ))
-}
-
-struct Consts<T> {
-    b1: T,
-    b2: T,
-    one_b1: T,
-    one_b2: T,
-    eps: T,
-    wd: T,
-    sc: T,
-}
-
-impl<T: Real> Consts<T> {
-    /// One element: the moments in place, and the step.
-    #[inline(always)]
-    fn lane(&self, w: T, g: T, m: &mut T, v: &mut T) -> T {
-        let g = g * self.sc;
-        *m = *m * self.b1 + g * self.one_b1;
-        *v = *v * self.b2 + g * g * self.one_b2;
-        *m / (v.sqrt() + self.eps) + w * self.wd
-    }
-}
-
-/// One LAMB update of a variable `w` with gradient `g` (scaled by `scale`, the clipping factor)
-/// and moments `m`, `v` (updated in place): `m = b1 m + (1 - b1) g`, `v = b2 v + (1 - b2) g^2`,
-/// `step = m / (sqrt(v) + eps) + wd w`, and the new `w - lr trust step` with
-/// `trust = clamp(|w|, 0, 10) / |step|` (1 when either norm is 0). Arithmetic in the variable's
-/// dtype, 8 lanes at a time (the squared norms in 8 partial sums of a fixed order, so the bits
-/// are fixed), compiled for AVX2 where the CPU has it.
-pub fn lamb_update<T: Real>(w: &[T], g: &[T], m: &mut [T], v: &mut [T], scale: f64, c: &LambConfig, lr: f64) -> Vec<T> {
-    let t = |x: f64| <T as candle_core::WithDType>::from_f64(x);
-    let (b1, b2, eps, wd, sc) = (t(c.beta1), t(c.beta2), t(c.eps), t(c.weight_decay), t(scale));
-    let (one_b1, one_b2) = (t(1.0 - c.beta1), t(1.0 - c.beta2));
-    let n = w.len();
-    let mut step = vec![T::zero(); n];
-    let k = Consts { b1, b2, one_b1, one_b2, eps, wd, sc };
-    let (w_sq, s_sq) = crate::model::fused::best(|| {
-        let mut wacc = [T::zero(); 8];
-        let mut sacc = [T::zero(); 8];
-        let full = n / 8 * 8;
-        let (wh, wt) = w.split_at(full);
-        let (gh, gt) = g.split_at(full);
-        let (mh, mt) = m.split_at_mut(full);
-        let (vh, vt) = v.split_at_mut(full);
-        let (sh, st) = step.split_at_mut(full);
-        for ((((wc, gc), mc), vc), scn) in wh
-            .chunks_exact(8)
-            .zip(gh.chunks_exact(8))
-            .zip(mh.chunks_exact_mut(8))
-            .zip(vh.chunks_exact_mut(8))
-            .zip(sh.chunks_exact_mut(8))
-        {
-            for l in 0..8 {
-                let s = k.lane(wc[l], gc[l], &mut mc[l], &mut vc[l]);
-                scn[l] = s;
-                wacc[l] = wacc[l] + wc[l] * wc[l];
-                sacc[l] = sacc[l] + s * s;
-            }
-        }
-        for i in 0..wt.len() {
-            let s = k.lane(wt[i], gt[i], &mut mt[i], &mut vt[i]);
-            st[i] = s;
-            wacc[0] = wacc[0] + wt[i] * wt[i];
-            sacc[0] = sacc[0] + s * s;
-        }
-        let total = |a: [T; 8]| ((a[0] + a[4]) + (a[1] + a[5])) + ((a[2] + a[6]) + (a[3] + a[7]));
-        (<T as candle_core::WithDType>::to_f64(total(wacc)), <T as candle_core::WithDType>::to_f64(total(sacc)))
-    });
-    let (w_norm, s_norm) = (w_sq.sqrt().clamp(0.0, 10.0), s_sq.sqrt());
-    let trust = if w_norm == 0.0 || s_norm == 0.0 { 1.0 } else { w_norm / s_norm };
-    let k = t(lr * trust);
-    crate::model::fused::best(|| {
-        for (s, &wi) in step.iter_mut().zip(w) {
-            *s = wi - *s * k;
-        }
-    });
-    step
 }
 
 #[cfg(test)]
