@@ -3,7 +3,11 @@
 //! whether the gripper and collision flags match. A direct read of how well the policy locates
 //! things in scenes it never saw, without the executor in the way.
 //!
-//!     cargo run --release --example first_action_error -- <checkpoint dir> [kitchen|living_room] [episodes]
+//!     cargo run --release --example first_action_error -- <checkpoint dir> [kitchen|living_room] [episodes] [first seed]
+//!
+//! The first seed defaults to the test split's (1,000,000); 0 reads the training episodes' scenes
+//! (episode e of a skill is seed e, variation e mod variations), which tells a policy that does not
+//! generalise from one whose observations differ between recording and evaluation.
 use nbagent::config::SimConfig;
 use nbagent::model::policy::Policy;
 use nbagent::sim::tasks::{suite, Suite};
@@ -16,6 +20,8 @@ fn main() {
     let dir = args.get(1).expect("usage: first_action_error <checkpoint dir> [suite] [episodes]").clone();
     let which = Suite::parse(args.get(2).map_or("kitchen", |s| s.as_str())).expect("suite: kitchen or living_room");
     let episodes: usize = args.get(3).map_or(12, |s| s.parse().expect("episodes: a number"));
+    let first_seed: u64 =
+        args.get(4).map_or(nbagent::eval::TEST_SEED_BASE, |s| s.parse().expect("first seed: a number"));
     let st = checkpoint::read_state(Path::new(&dir)).unwrap();
     let mut p = Policy::new(&st.model, st.sep, 0).unwrap();
     checkpoint::load_policy(Path::new(&dir), &mut p).unwrap();
@@ -30,7 +36,7 @@ fn main() {
         let mut n = 0;
         let mut flags_ok = 0;
         for e in 0..episodes {
-            let ep = spec.episode(&sim, 1_000_000 + e as u64, e % spec.variations).unwrap();
+            let ep = spec.episode(&sim, first_seed + e as u64, e % spec.variations).unwrap();
             let acts = ep.task.expert(&ep.world);
             let mut renderer = Renderer::new();
             let mut frame = Frame::new(sim.cameras.width, sim.cameras.height);
