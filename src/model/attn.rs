@@ -59,6 +59,10 @@ enum Probs {
 
 type Saved = Arc<Mutex<Option<Probs>>>;
 
+fn poisoned() -> candle_core::Error {
+    candle_core::Error::Msg("attention: the saved probabilities' lock was poisoned by a panic".into())
+}
+
 /// A raw pointer that tasks writing disjoint parts of one buffer may share.
 #[derive(Clone, Copy)]
 struct Ptr<T>(*mut T);
@@ -246,7 +250,7 @@ impl CustomOp1 for SelfAttn {
             }
             dt => candle_core::bail!("self-attention: dtype {dt:?}"),
         };
-        *self.saved.lock().expect("attention probabilities") = Some(probs);
+        *self.saved.lock().map_err(|_| poisoned())? = Some(probs);
         Ok((out, Shape::from((s.b, s.n, s.inner()))))
     }
 
@@ -266,7 +270,7 @@ impl CustomOp2 for SelfAttnBwd {
 
     fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
         let s = self.0.dims(l1)?;
-        let saved = self.0.saved.lock().expect("attention probabilities");
+        let saved = self.0.saved.lock().map_err(|_| poisoned())?;
         let out = match (s1.dtype(), saved.as_ref()) {
             (DType::F32, Some(Probs::F32(p))) => {
                 let x = slice::<f32>(s1, l1)?;
@@ -328,7 +332,7 @@ impl CustomOp2 for CrossAttn {
             }
             dt => candle_core::bail!("cross-attention: dtype {dt:?}"),
         };
-        *self.saved.lock().expect("attention probabilities") = Some(probs);
+        *self.saved.lock().map_err(|_| poisoned())? = Some(probs);
         Ok((out, Shape::from((s.b, s.n, s.inner()))))
     }
 
@@ -363,7 +367,7 @@ impl CustomOp3 for CrossAttnBwd {
         let s = self.0.dims(l1, l2)?;
         let nq = l1.shape().elem_count();
         let total = nq + l2.shape().elem_count();
-        let saved = self.0.saved.lock().expect("attention probabilities");
+        let saved = self.0.saved.lock().map_err(|_| poisoned())?;
         let out = match (s1.dtype(), saved.as_ref()) {
             (DType::F32, Some(Probs::F32(p))) => {
                 let mut dx = vec![0f32; total];
