@@ -192,6 +192,24 @@ fn backward<T: Real + 'static>(q: &[T], kv: &[T], probs: &[T], g: &[T], s: &Dims
     });
 }
 
+/// Self-attention's backward: `dqkv`, laid out as `qkv`.
+fn self_bwd<T: Real + 'static>(qkv: &[T], probs: &[T], g: &[T], s: &Dims) -> Vec<T> {
+    let mut dx = vec![T::zero(); qkv.len()];
+    let dp = Ptr(dx.as_mut_ptr());
+    backward(qkv, qkv, probs, g, s, dp, dp);
+    dx
+}
+
+/// Cross-attention's backward: `[dq | dkv]` in one buffer.
+fn cross_bwd<T: Real + 'static>(q: &[T], kv: &[T], probs: &[T], g: &[T], s: &Dims) -> Vec<T> {
+    let mut dx = vec![T::zero(); q.len() + kv.len()];
+    let base = dx.as_mut_ptr();
+    // SAFETY: dq is the first q.len() elements, dkv the rest
+    let (dq, dkv) = (Ptr(base), Ptr(unsafe { base.add(q.len()) }));
+    backward(q, kv, probs, g, s, dq, dkv);
+    dx
+}
+
 fn dims3(l: &Layout, what: &str) -> Result<(usize, usize, usize)> {
     match l.dims() {
         &[a, b, c] => Ok((a, b, c)),
@@ -272,20 +290,8 @@ impl CustomOp2 for SelfAttnBwd {
         let s = self.0.dims(l1)?;
         let saved = self.0.saved.lock().map_err(|_| poisoned())?;
         let out = match (s1.dtype(), saved.as_ref()) {
-            (DType::F32, Some(Probs::F32(p))) => {
-                let x = slice::<f32>(s1, l1)?;
-                let mut dx = vec![0f32; x.len()];
-                let dp = Ptr(dx.as_mut_ptr());
-                backward(x, x, p, slice::<f32>(s2, l2)?, &s, dp, dp);
-                CpuStorage::F32(dx)
-            }
-            (DType::F64, Some(Probs::F64(p))) => {
-                let x = slice::<f64>(s1, l1)?;
-                let mut dx = vec![0f64; x.len()];
-                let dp = Ptr(dx.as_mut_ptr());
-                backward(x, x, p, slice::<f64>(s2, l2)?, &s, dp, dp);
-                CpuStorage::F64(dx)
-            }
+            (DType::F32, Some(Probs::F32(p))) => CpuStorage::F32(self_bwd(slice(s1, l1)?, p, slice(s2, l2)?, &s)),
+            (DType::F64, Some(Probs::F64(p))) => CpuStorage::F64(self_bwd(slice(s1, l1)?, p, slice(s2, l2)?, &s)),
             (dt, _) => candle_core::bail!("self-attention backward: dtype {dt:?} without its forward's probabilities"),
         };
         Ok((out, l1.shape().clone()))
@@ -365,25 +371,14 @@ impl CustomOp3 for CrossAttnBwd {
         l3: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
         let s = self.0.dims(l1, l2)?;
-        let nq = l1.shape().elem_count();
-        let total = nq + l2.shape().elem_count();
+        let total = l1.shape().elem_count() + l2.shape().elem_count();
         let saved = self.0.saved.lock().map_err(|_| poisoned())?;
         let out = match (s1.dtype(), saved.as_ref()) {
             (DType::F32, Some(Probs::F32(p))) => {
-                let mut dx = vec![0f32; total];
-                let base = dx.as_mut_ptr();
-                // SAFETY: dq is the first nq elements, dkv the rest
-                let (dq, dkv) = (Ptr(base), Ptr(unsafe { base.add(nq) }));
-                backward(slice::<f32>(s1, l1)?, slice::<f32>(s2, l2)?, p, slice::<f32>(s3, l3)?, &s, dq, dkv);
-                CpuStorage::F32(dx)
+                CpuStorage::F32(cross_bwd(slice(s1, l1)?, slice(s2, l2)?, p, slice(s3, l3)?, &s))
             }
             (DType::F64, Some(Probs::F64(p))) => {
-                let mut dx = vec![0f64; total];
-                let base = dx.as_mut_ptr();
-                // SAFETY: as above
-                let (dq, dkv) = (Ptr(base), Ptr(unsafe { base.add(nq) }));
-                backward(slice::<f64>(s1, l1)?, slice::<f64>(s2, l2)?, p, slice::<f64>(s3, l3)?, &s, dq, dkv);
-                CpuStorage::F64(dx)
+                CpuStorage::F64(cross_bwd(slice(s1, l1)?, slice(s2, l2)?, p, slice(s3, l3)?, &s))
             }
             (dt, _) => candle_core::bail!("cross-attention backward: dtype {dt:?} without its forward's probabilities"),
         };
