@@ -46,22 +46,35 @@ fn samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> {
 fn train_step(c: &mut Criterion) {
     nbagent::util::set_compute_threads(1);
     nbagent::util::tune_allocator();
-    let cfg = load_model("cpu").expect("cpu model");
-    let policy = Policy::new(&cfg, false, 0).expect("builds");
-    eprintln!("cpu default: {} parameters", policy.total_params());
-    let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).expect("optimiser");
-    let batch = samples(cfg.grid, cfg.lang_len, 4);
+    let shipped = load_model("cpu").expect("cpu model");
+    // `cpu_default_*` is the peer's architecture exactly, which has no per-voxel skip; the shipped
+    // preset adds one (`voxel_skip = 16`), timed as `cpu_shipped_*`.
+    let mut peer = shipped.clone();
+    peer.voxel_skip = 0;
     let mut g = c.benchmark_group("train_step");
     g.sample_size(20);
-    for workers in [1usize, 2] {
-        g.bench_function(format!("cpu_default_batch4_threads{workers}"), |b| {
-            b.iter(|| {
-                let (grads, _) =
-                    batch_grads(&policy, &opt, batch.clone(), None, workers, &nbagent::strategy::joint::Joint, None)
-                        .expect("step");
-                opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
-            })
-        });
+    for (name, cfg) in [("cpu_default", &peer), ("cpu_shipped", &shipped)] {
+        let policy = Policy::new(cfg, false, 0).expect("builds");
+        eprintln!("{name}: {} parameters", policy.total_params());
+        let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).expect("optimiser");
+        let batch = samples(cfg.grid, cfg.lang_len, 4);
+        for workers in [1usize, 2] {
+            g.bench_function(format!("{name}_batch4_threads{workers}"), |b| {
+                b.iter(|| {
+                    let (grads, _) = batch_grads(
+                        &policy,
+                        &opt,
+                        batch.clone(),
+                        None,
+                        workers,
+                        &nbagent::strategy::joint::Joint,
+                        None,
+                    )
+                    .expect("step");
+                    opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
+                })
+            });
+        }
     }
     g.finish();
 }
