@@ -45,6 +45,22 @@ pub struct ModelConfig {
     /// means 0, what checkpoints written before the option existed were trained with.
     #[serde(default)]
     pub voxel_skip: usize,
+    /// The rotation, gripper and collision heads also read the decoded features of the token that
+    /// holds the translation target: the demonstrated voxel in training, the translation argmax at
+    /// inference (RVT and Act3D predict rotation at the chosen location this way; PerAct reads
+    /// global pooled features only, which left the yaw of object-aligned grasps 10-25 degrees
+    /// off on test scenes, README "Joint training"). Absent means off, what checkpoints written
+    /// before the option existed were trained with.
+    #[serde(default)]
+    pub local_head: bool,
+    /// Channels of a 3x3x3 convolution over the token grid after the decoder (0 = none): each
+    /// token's decoded features are reduced to this many, its 27 neighbours' (zero outside the
+    /// grid) are concatenated and mapped back, and the result is added to the token's features
+    /// before the heads. PerAct's upsampling convolutions give its translation head this
+    /// neighbourhood; here it lets an empty token (a target in free space) see what is beside it.
+    /// Absent means 0, what checkpoints written before the option existed were trained with.
+    #[serde(default)]
+    pub token_conv: usize,
 }
 
 fn default_bank_slots() -> usize {
@@ -96,6 +112,7 @@ impl ModelConfig {
             check_range(src, k, v, 1, 4096)?;
         }
         check_range(src, "depth", self.depth, 0, 32)?;
+        check_range(src, "token_conv", self.token_conv, 0, 256)?;
         let widths = crate::model::fused::SKIP_WIDTHS;
         if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
             return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));

@@ -188,6 +188,31 @@ pub fn fourier_positions(cfg: &ModelConfig, dev: &candle_core::Device) -> Result
     Tensor::from_vec(v, (1, seq, td), dev)
 }
 
+/// The 3x3x3 neighbours of every token of a `q^3` token grid (patchify order), 27 per token in
+/// (dx, dy, dz) order from -1 to 1, as row indices into the `q^3` token rows followed by one zero
+/// row (index `q^3`) that stands for every neighbour outside the grid.
+pub fn neighbour_index(q: usize, dev: &candle_core::Device) -> Result<Tensor> {
+    let t = q * q * q;
+    let mut v = Vec::with_capacity(t * 27);
+    for ix in 0..q as i64 {
+        for iy in 0..q as i64 {
+            for iz in 0..q as i64 {
+                for dx in -1..=1 {
+                    for dy in -1..=1 {
+                        for dz in -1..=1 {
+                            let (x, y, z) = (ix + dx, iy + dy, iz + dz);
+                            let inside = [x, y, z].iter().all(|&a| (0..q as i64).contains(&a));
+                            let qi = q as i64;
+                            v.push(if inside { ((x * qi + y) * qi + z) as u32 } else { t as u32 });
+                        }
+                    }
+                }
+            }
+        }
+    }
+    Tensor::from_vec(v, t * 27, dev)
+}
+
 #[derive(Debug, Clone)]
 pub struct PerceiverIO {
     cfg: ModelConfig,
@@ -210,6 +235,9 @@ pub struct PerceiverIO {
     /// PerAct's `d0` skip (`voxel_skip` channels): each voxel's own features, weighed into its
     /// translation logit by a gate from its token's decoded features.
     skip: Option<(Linear, Linear)>,
+    /// `token_conv`: the reduction, the mixing layer over the 27 neighbours, and the gather
+    /// index into the zero-padded token rows (`[t * 27]`, `t` = the zero row).
+    conv: Option<(Linear, Linear, Tensor)>,
     pooled_norm: LayerNorm,
     pooled_hidden: Linear,
     pooled_out: Linear,
@@ -253,6 +281,8 @@ impl PerceiverIO {
         }
         let cross =
             Block::new(cfg.latent_dim, Some(td), cfg.cross_heads, cfg.dim_head, cfg.ff_mult, vb.pp("cross_attn"))?;
+        // max pools over the token features and the latents, and with `local_head` the target token's features
+        let pooled_dim = td + td / 2 + cfg.latent_dim + if cfg.local_head { td + td / 2 } else { 0 };
         Ok(PerceiverIO {
             cfg: cfg.clone(),
             patch: linear(p * p * p * CHANNELS, td / 2, vb.pp("patch"))?,
@@ -275,8 +305,16 @@ impl PerceiverIO {
                 0 => None,
                 k => Some((linear(CHANNELS, k, vb.pp("skip.voxel"))?, linear(td + td / 2, k, vb.pp("skip.gate"))?)),
             },
-            pooled_norm: LayerNorm::new(td + td / 2 + cfg.latent_dim, vb.pp("pooled.norm"))?,
-            pooled_hidden: linear(td + td / 2 + cfg.latent_dim, 64, vb.pp("pooled.hidden"))?,
+            conv: match cfg.token_conv {
+                0 => None,
+                k => Some((
+                    linear(td + td / 2, k, vb.pp("conv.reduce"))?,
+                    linear(27 * k, td + td / 2, vb.pp("conv.mix"))?,
+                    neighbour_index(cfg.grid / p, vb.device())?,
+                )),
+            },
+            pooled_norm: LayerNorm::new(pooled_dim, vb.pp("pooled.norm"))?,
+            pooled_hidden: linear(pooled_dim, 64, vb.pp("pooled.hidden"))?,
             pooled_out: linear(64, 3 * ROTATION_BINS + 4, vb.pp("pooled.out"))?,
         })
     }
@@ -290,8 +328,24 @@ impl PerceiverIO {
     }
 
     /// `voxels [b, 10, n, n, n]`, `proprio [b, 4]`, `lang [b, lang_len, lang_dim]`; `codes` are
-    /// the samples' skill codes, required with SEP and ignored without.
+    /// the samples' skill codes, required with SEP and ignored without. With `local_head`, the
+    /// pooled heads read the token of each sample's translation argmax (inference).
     pub fn forward(&self, voxels: &Tensor, proprio: &Tensor, lang: &Tensor, codes: Option<&Codes>) -> Result<QOutput> {
+        self.forward_at(voxels, proprio, lang, codes, None)
+    }
+
+    /// [`Self::forward`] with the voxel (`[b]`, flat C-order index into the grid, as
+    /// [`QTargets::voxel`]) whose token the pooled heads read under `local_head`: training passes
+    /// the demonstrated target, as RVT does; `None` takes the translation argmax. Without
+    /// `local_head`, `at` is ignored.
+    pub fn forward_at(
+        &self,
+        voxels: &Tensor,
+        proprio: &Tensor,
+        lang: &Tensor,
+        codes: Option<&Codes>,
+        at: Option<&Tensor>,
+    ) -> Result<QOutput> {
         let c = &self.cfg;
         let (n, p) = (c.grid, c.patch);
         let f = CHANNELS;
@@ -341,7 +395,15 @@ impl PerceiverIO {
         )?;
         // translation: each token's p^3 voxel logits from its decoded features and its patch token,
         // unpatchified to the grid: [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
-        let u = Tensor::cat(&[&dec, &vox_tokens], D::Minus1)?;
+        let mut u = Tensor::cat(&[&dec, &vox_tokens], D::Minus1)?;
+        if let Some((reduce, mix, idx)) = &self.conv {
+            // 3x3x3 over the token grid: gather the 27 neighbours' reduced features (zero row at t)
+            let r = lrelu(&reduce.forward(&u)?)?;
+            let k = c.token_conv;
+            let padded = Tensor::cat(&[&r, &Tensor::zeros((b, 1, k), r.dtype(), r.device())?], 1)?;
+            let nb = padded.index_select(idx, 1)?.reshape((b, t, 27 * k))?;
+            u = (&u + lrelu(&mix.forward(&nb)?)?)?;
+        }
         let mut logits = self.trans.forward(&u)?;
         if let Some((voxel, gate)) = &self.skip {
             // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`fused::voxel_skip`)
@@ -354,8 +416,32 @@ impl PerceiverIO {
         }
         let translation =
             logits.reshape(vec![b, q, q, q, p, p, p])?.permute(vec![0, 1, 4, 2, 5, 3, 6])?.reshape((b, n * n * n))?;
-        // pooled features: max over tokens and over latents
-        let pooled = self.pooled_norm.forward(&Tensor::cat(&[&u.max(1)?, &x.max(1)?], D::Minus1)?)?;
+        // pooled features: max over tokens and over latents (and the target token's features)
+        let mut feats = vec![u.max(1)?, x.max(1)?];
+        if c.local_head {
+            let flat = match at {
+                Some(v) => v.to_vec1::<u32>()?,
+                None => translation.argmax(D::Minus1)?.to_vec1::<u32>()?,
+            };
+            if flat.len() != b {
+                candle_core::bail!("{} target voxels for a batch of {b}", flat.len());
+            }
+            let rows = flat
+                .iter()
+                .enumerate()
+                .map(|(i, &v)| {
+                    let v = v as usize;
+                    let (vx, vy, vz) = (v / (n * n), v / n % n, v % n);
+                    if vx >= n {
+                        candle_core::bail!("target voxel {v} outside a {n}^3 grid");
+                    }
+                    Ok((i * t + ((vx / p) * q + vy / p) * q + vz / p) as u32)
+                })
+                .collect::<Result<Vec<u32>>>()?;
+            let idx = Tensor::from_vec(rows, b, u.device())?;
+            feats.push(u.reshape((b * t, u.dim(2)?))?.index_select(&idx, 0)?);
+        }
+        let pooled = self.pooled_norm.forward(&Tensor::cat(&feats, D::Minus1)?)?;
         let out = self.pooled_out.forward(&lrelu(&self.pooled_hidden.forward(&pooled)?)?)?;
         let r = 3 * ROTATION_BINS;
         Ok(QOutput {
@@ -501,6 +587,121 @@ mod tests {
         let own = (after[idx] - before[idx]).abs();
         let others = (0..before.len()).filter(|&j| j != idx).map(|j| (after[j] - before[j]).abs()).fold(0.0, f64::max);
         assert!(own > 1e-6 && others == 0.0, "own logit moved {own}, another {others}");
+    }
+
+    /// `token_conv`: the neighbour index of a 4^3 token grid, and the translation loss's
+    /// gradients through the gather (f64, central differences).
+    #[test]
+    fn token_conv_gathers_neighbours_and_its_gradients_are_right() {
+        let dev = Device::Cpu;
+        let idx: Vec<u32> = neighbour_index(4, &dev).unwrap().to_vec1().unwrap();
+        assert_eq!(idx.len(), 64 * 27);
+        // token 0 (corner): 8 neighbours inside, the centre (offset 13) is itself
+        let corner = &idx[..27];
+        assert_eq!(corner.iter().filter(|&&i| i != 64).count(), 8);
+        assert_eq!(corner[13], 0);
+        // token (1, 2, 3): offset (+1, -1, 0) is token (2, 1, 3); (.., .., +1) is outside
+        let tk = (4 + 2) * 4 + 3;
+        let row = &idx[tk * 27..][..27];
+        assert_eq!(row[(2 * 3) * 3 + 1], ((2 * 4 + 1) * 4 + 3) as u32);
+        assert_eq!(row[(1 * 3 + 1) * 3 + 2], 64);
+        let cfg = ModelConfig { token_conv: 4, local_head: true, ..ModelConfig::tiny() };
+        let map = VarMap::new();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+        let (v, p, l, t) = batch(&cfg, 2, &dev);
+        let (v, p, l) =
+            (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        let loss_of = |m: &PerceiverIO| {
+            let parts = q_loss_parts(&m.forward_at(&v, &p, &l, None, Some(&t.voxel)).unwrap(), &t).unwrap();
+            (&parts[0] + &parts[1]).unwrap()
+        };
+        let grads = loss_of(&m).backward().unwrap();
+        let vars: Vec<(String, candle_core::Var)> =
+            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let h = 1e-6;
+        let mut checked = 0;
+        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with("conv.") || n == "patch.weight") {
+            let g: Vec<f64> = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let shape = var.as_tensor().shape().clone();
+            for i in (0..base.len()).step_by((base.len() / 4).max(1)) {
+                let at = |d: f64| {
+                    let mut x = base.clone();
+                    x[i] += d;
+                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
+                    loss_of(&m).to_scalar::<f64>().unwrap()
+                };
+                let numeric = (at(h) - at(-h)) / (2.0 * h);
+                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
+                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
+                checked += 1;
+            }
+        }
+        assert!(checked >= 20, "{checked} entries checked");
+    }
+
+    /// `local_head`: the pooled heads read the token of the given voxel (the same outputs for two
+    /// voxels of one token, others for a voxel of another token, the translation argmax's token
+    /// without one), and the rotation loss's gradients through that gather are right (f64,
+    /// central differences).
+    #[test]
+    fn local_head_reads_the_target_token_and_its_gradients_are_right() {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig { local_head: true, ..ModelConfig::tiny() };
+        let map = VarMap::new();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+        let (v, p, l, t) = batch(&cfg, 2, &dev);
+        let (v, p, l) =
+            (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        let n = cfg.grid;
+        let flat = |x: usize, y: usize, z: usize| ((x * n + y) * n + z) as u32;
+        let rot = |at: Option<&Tensor>| -> Vec<f64> {
+            m.forward_at(&v, &p, &l, None, at).unwrap().rotation.flatten_all().unwrap().to_vec1().unwrap()
+        };
+        // voxels (0,0,0) and (3,2,1) share token 0 (patch 4); (4,0,0) is in another token
+        let a = rot(Some(&Tensor::new(&[flat(0, 0, 0), flat(5, 9, 13)], &dev).unwrap()));
+        let same = rot(Some(&Tensor::new(&[flat(3, 2, 1), flat(5, 9, 13)], &dev).unwrap()));
+        let other = rot(Some(&Tensor::new(&[flat(4, 0, 0), flat(5, 9, 13)], &dev).unwrap()));
+        let r = 3 * ROTATION_BINS;
+        assert_eq!(a, same);
+        assert!(a[..r].iter().zip(&other[..r]).any(|(x, y)| (x - y).abs() > 1e-9), "another token, same output");
+        assert_eq!(a[r..], other[r..], "the second sample's output moved with the first's voxel");
+        let out = m.forward(&v, &p, &l, None).unwrap();
+        let argmax = out.translation.argmax(D::Minus1).unwrap();
+        assert_eq!(rot(None), rot(Some(&argmax)));
+        assert!(m.forward_at(&v, &p, &l, None, Some(&Tensor::new(&[0u32], &dev).unwrap())).is_err());
+        // gradients of the rotation loss with the demonstrated voxels as `at`
+        let loss_of = |m: &PerceiverIO| {
+            q_loss_parts(&m.forward_at(&v, &p, &l, None, Some(&t.voxel)).unwrap(), &t).unwrap()[1].clone()
+        };
+        let grads = loss_of(&m).backward().unwrap();
+        let vars: Vec<(String, candle_core::Var)> =
+            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let h = 1e-6;
+        let mut checked = 0;
+        for (name, var) in vars.iter().filter(|(n, _)| {
+            n.starts_with("pooled.") || n == "trans.weight" || n == "patch.weight" || n.starts_with("decoder.attn")
+        }) {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let shape = var.as_tensor().shape().clone();
+            for i in (0..base.len()).step_by((base.len() / 3).max(1)) {
+                let at = |d: f64| {
+                    let mut x = base.clone();
+                    x[i] += d;
+                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
+                    loss_of(&m).to_scalar::<f64>().unwrap()
+                };
+                let numeric = (at(h) - at(-h)) / (2.0 * h);
+                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
+                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
+                checked += 1;
+            }
+        }
+        assert!(checked >= 20, "{checked} entries checked");
     }
 
     #[test]

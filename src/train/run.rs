@@ -114,13 +114,14 @@ pub fn batch_grads(
         let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
         let batch = to_batch(part, cfg.grid, cfg.lang_len, &dev)?;
         let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
-        let out = policy.model.forward(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref())?;
+        let at = Some(&batch.targets.voxel);
+        let out = policy.model.forward_at(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref(), at)?;
         let parts = q_loss_parts(&out, &batch.targets)?;
         let mut loss = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
         // the teacher only where the strategy's loss will read it (memory samples present)
         let t_out = match teacher {
             Some(t) if memory.iter().any(|&m| m) => {
-                Some(t.model.forward(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref())?)
+                Some(t.model.forward_at(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref(), at)?)
             }
             _ => None,
         };

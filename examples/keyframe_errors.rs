@@ -1,0 +1,96 @@
+//! Per-keyframe accuracy of a checkpoint along the expert's own trajectory (teacher forcing): each
+//! test episode is recorded as a demo is, and its first chain of training pairs (the scene before
+//! the first action, then keyframe to keyframe) is predicted from the recorded observations, no
+//! augmentation; the prediction is compared with the pair's target as training sees it. The last
+//! argument 0 reads the training seeds instead.
+//! Prints, per skill and keyframe index, how often the voxel is within 0 / 1 voxels (Chebyshev),
+//! all three rotation bins within 1 bin, and both flags right.
+//!
+//!     cargo run --release --example keyframe_errors -- <checkpoint dir> [kitchen|living_room] [episodes] [first seed]
+use nbagent::config::SimConfig;
+use nbagent::data::record::record_expert;
+use nbagent::model::policy::Policy;
+use nbagent::sim::tasks::{suite, Suite};
+use nbagent::train::checkpoint;
+use nbagent::train::data::TrainEpisode;
+use nbagent::voxel::{ActionBins, GridSpec, VoxelGrid};
+use std::path::Path;
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let dir = args.get(1).expect("usage: keyframe_errors <checkpoint dir> [suite] [episodes]").clone();
+    let which = Suite::parse(args.get(2).map_or("kitchen", |s| s.as_str())).expect("suite: kitchen or living_room");
+    let episodes: usize = args.get(3).map_or(12, |s| s.parse().expect("episodes: a number"));
+    let first_seed: u64 =
+        args.get(4).map_or(nbagent::eval::TEST_SEED_BASE, |s| s.parse().expect("first seed: a number"));
+    let st = checkpoint::read_state(Path::new(&dir)).unwrap();
+    let mut p = Policy::new(&st.model, st.sep, 0).unwrap();
+    checkpoint::load_policy(Path::new(&dir), &mut p).unwrap();
+    let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
+    let sim = SimConfig::default_preset();
+    let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();
+    let bins = ActionBins::new(spec_grid);
+    let mut grid = VoxelGrid::new(spec_grid);
+    for spec in suite(which) {
+        // per keyframe index: [count, voxel exact, voxel <= 1, rotation <= 1 bin, flags, all of (<=1, rot, flags)]
+        let mut stats: Vec<[usize; 6]> = Vec::new();
+        let mut all_ok_eps = 0;
+        for e in 0..episodes {
+            let seed = first_seed + e as u64;
+            let (rec, _) = record_expert(spec, &sim, seed, e % spec.variations, false).unwrap();
+            if !rec.success {
+                continue;
+            }
+            let te = TrainEpisode::from_episode(&rec, Path::new("test")).unwrap();
+            let lang = enc.encode(&te.instruction).unwrap();
+            let slot = nbagent::eval::slot_for(&p, nbagent::config::setting::Routing::Bank, &lang.sentence, None);
+            let mut ep_ok = true;
+            // the first chain: the scene before the first action, then keyframe to keyframe
+            for (t, pair) in te.pairs.iter().take(rec.keyframes.len()).enumerate() {
+                let o = te.obs.iter().find(|o| o.step == pair.obs_step).unwrap();
+                let vox = grid.voxelize(&te.points(o), &o.rgb).unwrap().to_vec();
+                let d = nbagent::eval::act(&p, &vox, pair.proprio, &lang, slot).unwrap();
+                let want = bins.discretize(&pair.action).unwrap();
+                let dist = (0..3).map(|i| (d.voxel[i] as i64 - want.voxel[i] as i64).abs()).max().unwrap();
+                let rd = (0..3)
+                    .map(|i| {
+                        let x = (d.rotation[i] as i64 - want.rotation[i] as i64).rem_euclid(72);
+                        x.min(72 - x)
+                    })
+                    .max()
+                    .unwrap();
+                if std::env::var("VERBOSE").is_ok() {
+                    println!(
+                        "    ep {e} kf {t}: voxel {:?} want {:?}, rotation {:?} want {:?}",
+                        d.voxel, want.voxel, d.rotation, want.rotation
+                    );
+                }
+                let flags = d.gripper_open == want.gripper_open && d.ignore_collisions == want.ignore_collisions;
+                if stats.len() <= t {
+                    stats.push([0; 6]);
+                }
+                let s = &mut stats[t];
+                s[0] += 1;
+                s[1] += (dist == 0) as usize;
+                s[2] += (dist <= 1) as usize;
+                s[3] += (rd <= 1) as usize;
+                s[4] += flags as usize;
+                let ok = dist <= 1 && rd <= 1 && flags;
+                s[5] += ok as usize;
+                ep_ok &= ok;
+            }
+            all_ok_eps += ep_ok as usize;
+        }
+        println!("{} ({} of {} episodes right at every keyframe)", spec.name, all_ok_eps, episodes);
+        for (t, s) in stats.iter().enumerate() {
+            println!(
+                "  keyframe {t}: voxel exact {:2}/{n}, <=1 {:2}/{n}, rotation <=1 bin {:2}/{n}, flags {:2}/{n}, all {:2}/{n}",
+                s[1],
+                s[2],
+                s[3],
+                s[4],
+                s[5],
+                n = s[0]
+            );
+        }
+    }
+}
