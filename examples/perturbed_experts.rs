@@ -5,7 +5,7 @@
 //!
 //!     cargo run --release --example perturbed_experts -- [grid] [episodes] [shift] [yaw] [skill,...]
 use nbagent::config::SimConfig;
-use nbagent::sim::tasks::ALL;
+use nbagent::sim::tasks::{quantised, ALL};
 use nbagent::voxel::action::{rotation_bins, rotation_of_bins};
 use rand::{Rng, SeedableRng};
 
@@ -29,11 +29,8 @@ fn main() {
                 .task
                 .expert(&ep.world)
                 .into_iter()
-                .map(|mut a| {
-                    for (i, o) in offset.iter().enumerate() {
-                        let x = a.position[i] + o;
-                        a.position[i] = (x / voxel).floor() * voxel + voxel / 2.0 - o;
-                    }
+                .map(|a| {
+                    let mut a = quantised(a, voxel, offset);
                     if shift != 0 {
                         let axis = rng.random_range(0..3);
                         let sign = if rng.random_bool(0.5) { 1.0 } else { -1.0 };

@@ -500,6 +500,48 @@ mod tests {
         (vox, prop, lang, t)
     }
 
+    /// Central differences (f64, step 1e-6) against autograd for every `step`-th entry (about
+    /// `per_var` a variable) of the variables `keep` selects; a variable without a gradient fails
+    /// unless `missing_ok`. Returns how many entries were checked.
+    fn check_grads(
+        map: &VarMap,
+        loss_of: &dyn Fn() -> Tensor,
+        keep: &dyn Fn(&str) -> bool,
+        per_var: usize,
+        missing_ok: bool,
+    ) -> usize {
+        let dev = Device::Cpu;
+        let grads = loss_of().backward().unwrap();
+        let vars: Vec<(String, candle_core::Var)> =
+            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        let h = 1e-6;
+        let mut checked = 0;
+        for (name, var) in vars.iter().filter(|(n, _)| keep(n)) {
+            let g = match grads.get(var.as_tensor()) {
+                Some(g) => g,
+                None if missing_ok => continue,
+                None => panic!("{name} has no gradient"),
+            };
+            let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
+            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            let shape = var.as_tensor().shape().clone();
+            for i in (0..base.len()).step_by((base.len() / per_var).max(1)) {
+                let at = |d: f64| {
+                    let mut x = base.clone();
+                    x[i] += d;
+                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
+                    loss_of().to_scalar::<f64>().unwrap()
+                };
+                let numeric = (at(h) - at(-h)) / (2.0 * h);
+                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
+                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
+                checked += 1;
+            }
+        }
+        checked
+    }
+
     #[test]
     fn fourier_positions_are_zero_on_language_and_distinct_on_voxel_tokens() {
         let cfg = crate::config::setting::load_model("tiny").unwrap();
@@ -543,35 +585,12 @@ mod tests {
         let (v, p, l) =
             (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
         let loss_of = |m: &PerceiverIO| q_loss_parts(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap()[0].clone();
-        let grads = loss_of(&m).backward().unwrap();
-        let vars: Vec<(String, candle_core::Var)> =
-            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        let h = 1e-6;
-        let mut checked = 0;
-        for (name, var) in
-            vars.iter().filter(|(n, _)| n.starts_with("skip.") || n == "trans.weight" || n == "patch.weight")
-        {
-            let g: Vec<f64> = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
-            let shape = var.as_tensor().shape().clone();
-            for i in (0..base.len()).step_by((base.len() / 4).max(1)) {
-                let at = |d: f64| {
-                    let mut x = base.clone();
-                    x[i] += d;
-                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
-                    loss_of(&m).to_scalar::<f64>().unwrap()
-                };
-                let numeric = (at(h) - at(-h)) / (2.0 * h);
-                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
-                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
-                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
-                checked += 1;
-            }
-        }
+        let keep = |n: &str| n.starts_with("skip.") || n == "trans.weight" || n == "patch.weight";
+        let checked = check_grads(&map, &|| loss_of(&m), &keep, 4, false);
         assert!(checked >= 20, "{checked} entries checked");
         // with the patch embedding zeroed, the voxels reach the logits through the skip alone:
         // changing voxel (1, 2, 3) moves its own logit and no other
-        let patch = &vars.iter().find(|(n, _)| n == "patch.weight").unwrap().1;
+        let patch = map.data().lock().unwrap().get("patch.weight").unwrap().clone();
         patch.set(&patch.as_tensor().zeros_like().unwrap()).unwrap();
         let n = cfg.grid;
         let idx = (n + 2) * n + 3;
@@ -615,29 +634,8 @@ mod tests {
             let parts = q_loss_parts(&m.forward_at(&v, &p, &l, None, Some(&t.voxel)).unwrap(), &t).unwrap();
             (&parts[0] + &parts[1]).unwrap()
         };
-        let grads = loss_of(&m).backward().unwrap();
-        let vars: Vec<(String, candle_core::Var)> =
-            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        let h = 1e-6;
-        let mut checked = 0;
-        for (name, var) in vars.iter().filter(|(n, _)| n.starts_with("conv.") || n == "patch.weight") {
-            let g: Vec<f64> = grads.get(var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
-            let shape = var.as_tensor().shape().clone();
-            for i in (0..base.len()).step_by((base.len() / 4).max(1)) {
-                let at = |d: f64| {
-                    let mut x = base.clone();
-                    x[i] += d;
-                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
-                    loss_of(&m).to_scalar::<f64>().unwrap()
-                };
-                let numeric = (at(h) - at(-h)) / (2.0 * h);
-                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
-                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
-                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
-                checked += 1;
-            }
-        }
+        let keep = |n: &str| n.starts_with("conv.") || n == "patch.weight";
+        let checked = check_grads(&map, &|| loss_of(&m), &keep, 4, false);
         assert!(checked >= 20, "{checked} entries checked");
     }
 
@@ -675,32 +673,11 @@ mod tests {
         let loss_of = |m: &PerceiverIO| {
             q_loss_parts(&m.forward_at(&v, &p, &l, None, Some(&t.voxel)).unwrap(), &t).unwrap()[1].clone()
         };
-        let grads = loss_of(&m).backward().unwrap();
-        let vars: Vec<(String, candle_core::Var)> =
-            map.data().lock().unwrap().iter().map(|(k, v)| (k.clone(), v.clone())).collect();
-        let h = 1e-6;
-        let mut checked = 0;
-        for (name, var) in vars.iter().filter(|(n, _)| {
+        // trans.weight is off the rotation loss's path when `at` is given: no gradient to check
+        let keep = |n: &str| {
             n.starts_with("pooled.") || n == "trans.weight" || n == "patch.weight" || n.starts_with("decoder.attn")
-        }) {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
-            let g: Vec<f64> = g.flatten_all().unwrap().to_vec1().unwrap();
-            let base: Vec<f64> = var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
-            let shape = var.as_tensor().shape().clone();
-            for i in (0..base.len()).step_by((base.len() / 3).max(1)) {
-                let at = |d: f64| {
-                    let mut x = base.clone();
-                    x[i] += d;
-                    var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
-                    loss_of(&m).to_scalar::<f64>().unwrap()
-                };
-                let numeric = (at(h) - at(-h)) / (2.0 * h);
-                var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
-                let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
-                assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
-                checked += 1;
-            }
-        }
+        };
+        let checked = check_grads(&map, &|| loss_of(&m), &keep, 3, true);
         assert!(checked >= 20, "{checked} entries checked");
     }
 

@@ -296,20 +296,8 @@ impl Episode {
     /// successful step. This is the ceiling a policy with a perfect voxel classifier reaches, and
     /// the task designs keep it high at the CPU default's 32^3 grid (`tests/sim.rs`).
     pub fn run_expert_quantised(&mut self, voxel: f32, offset: [f32; 3]) -> EpisodeResult {
-        use crate::voxel::action::{rotation_bins, rotation_of_bins};
-        let actions: Vec<KeyframeAction> = self
-            .task
-            .expert(&self.world)
-            .into_iter()
-            .map(|mut a| {
-                for (i, o) in offset.iter().enumerate() {
-                    let x = a.position[i] + o;
-                    a.position[i] = (x / voxel).floor() * voxel + voxel / 2.0 - o;
-                }
-                a.rotation = rotation_of_bins(rotation_bins(a.rotation));
-                a
-            })
-            .collect();
+        let actions: Vec<KeyframeAction> =
+            self.task.expert(&self.world).into_iter().map(|a| quantised(a, voxel, offset)).collect();
         self.run_actions(&actions, true, &mut |_, _| {})
     }
 
@@ -318,6 +306,18 @@ impl Episode {
         let actions = self.task.expert(&self.world);
         self.run_actions(&actions, false, record)
     }
+}
+
+/// `a` as a voxel policy could name it: the position snapped to the centre of its voxel (side
+/// `voxel`, the grid shifted by `offset`), the rotation to its 5-degree bins.
+pub fn quantised(mut a: KeyframeAction, voxel: f32, offset: [f32; 3]) -> KeyframeAction {
+    use crate::voxel::action::{rotation_bins, rotation_of_bins};
+    for (i, o) in offset.iter().enumerate() {
+        let x = a.position[i] + o;
+        a.position[i] = (x / voxel).floor() * voxel + voxel / 2.0 - o;
+    }
+    a.rotation = rotation_of_bins(rotation_bins(a.rotation));
+    a
 }
 
 #[cfg(test)]
