@@ -85,7 +85,8 @@ fn paper_forward(_c: &mut Criterion) {
     let policy = Policy::new(&cfg, false, 0).expect("builds");
     let built = t.elapsed().as_secs_f64();
     let s = samples(cfg.grid, cfg.lang_len, 1);
-    let batch = nbagent::train::data::to_batch(s, cfg.grid, cfg.lang_len, &candle_core::Device::Cpu).expect("batch");
+    let batch = nbagent::train::data::to_batch(s, cfg.grid, cfg.action_grid(), cfg.lang_len, &candle_core::Device::Cpu)
+        .expect("batch");
     let t = Instant::now();
     let out = policy.model.forward(&batch.voxels, &batch.proprio, &batch.lang, None).expect("forward");
     let fwd = t.elapsed().as_secs_f64();

@@ -29,7 +29,7 @@ fn main() {
     let sim = SimConfig::default_preset();
     let rig = CameraRig::from_config(&sim.cameras);
     let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();
-    let bins = ActionBins::new(spec_grid);
+    let bins = ActionBins::new(GridSpec::rlbench(p.cfg.action_grid()).unwrap());
     for spec in suite(which) {
         let mut dv = Vec::new();
         let mut rot_ok = 0;

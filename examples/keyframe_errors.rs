@@ -28,7 +28,7 @@ fn main() {
     let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
     let sim = SimConfig::default_preset();
     let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();
-    let bins = ActionBins::new(spec_grid);
+    let bins = ActionBins::new(GridSpec::rlbench(p.cfg.action_grid()).unwrap());
     let mut grid = VoxelGrid::new(spec_grid);
     for spec in suite(which) {
         // per keyframe index: [count, voxel exact, voxel <= 1, rotation <= 1 bin, flags, all of (<=1, rot, flags)]

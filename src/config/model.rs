@@ -61,6 +61,16 @@ pub struct ModelConfig {
     /// Absent means 0, what checkpoints written before the option existed were trained with.
     #[serde(default)]
     pub token_conv: usize,
+    /// Translation cells per voxel side (1 or 2): with 2 the translation head names one of
+    /// `(2 grid)^3` cells (1.6 cm at 32^3) while the input stays `grid^3`; each token gives its
+    /// `(2 patch)^3` cells' logits and the voxel skip's term is shared by a voxel's 8 cells.
+    /// Absent means 1, what checkpoints written before the option existed were trained with.
+    #[serde(default = "default_trans_up")]
+    pub trans_up: usize,
+}
+
+fn default_trans_up() -> usize {
+    1
 }
 
 fn default_bank_slots() -> usize {
@@ -81,6 +91,11 @@ impl ModelConfig {
         let cfg: ModelConfig = parse_toml(text, origin)?;
         cfg.validate(&Source(origin.to_path_buf()))?;
         Ok(cfg)
+    }
+
+    /// Cells a side of the translation output (`grid * trans_up`): the grid actions are named on.
+    pub fn action_grid(&self) -> usize {
+        self.grid * self.trans_up
     }
 
     pub fn tokens(&self) -> usize {
@@ -113,6 +128,7 @@ impl ModelConfig {
         }
         check_range(src, "depth", self.depth, 0, 32)?;
         check_range(src, "token_conv", self.token_conv, 0, 256)?;
+        check_range(src, "trans_up", self.trans_up, 1, 2)?;
         let widths = crate::model::fused::SKIP_WIDTHS;
         if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
             return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));

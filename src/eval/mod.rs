@@ -68,6 +68,8 @@ pub fn act(
     let grip = out.gripper.argmax(D::Minus1)?.squeeze(0)?.to_scalar::<u32>()?;
     let coll = out.collision.argmax(D::Minus1)?.squeeze(0)?.to_scalar::<u32>()?;
     debug_assert!(rot.iter().all(|&r| (r as usize) < ROTATION_BINS));
+    // the translation argmax names a cell of the action grid
+    let n = cfg.action_grid();
     Ok(DiscreteAction {
         voxel: [flat / (n * n), flat / n % n, flat % n],
         rotation: [rot[0] as usize, rot[1] as usize, rot[2] as usize],
@@ -116,7 +118,7 @@ pub fn rollout(
     let mut frame = Frame::new(sim.cameras.width, sim.cameras.height);
     let spec_grid = GridSpec::rlbench(policy.cfg.grid)?;
     let mut grid = VoxelGrid::new(spec_grid);
-    let bins = ActionBins::new(spec_grid);
+    let bins = ActionBins::new(GridSpec::rlbench(policy.cfg.action_grid())?);
     let mut frames = frames;
     let mut outcome = EpisodeOutcome {
         seed,

@@ -300,7 +300,7 @@ impl PerceiverIO {
             decoder_norm_q: LayerNorm::new(td, vb.pp("decoder.norm_q"))?,
             decoder_norm_ctx: LayerNorm::new(cfg.latent_dim, vb.pp("decoder.norm_ctx"))?,
             decoder,
-            trans: linear(td + td / 2, p * p * p, vb.pp("trans"))?,
+            trans: linear(td + td / 2, (p * cfg.trans_up).pow(3), vb.pp("trans"))?,
             skip: match cfg.voxel_skip {
                 0 => None,
                 k => Some((linear(CHANNELS, k, vb.pp("skip.voxel"))?, linear(td + td / 2, k, vb.pp("skip.gate"))?)),
@@ -411,9 +411,20 @@ impl PerceiverIO {
             let wb = Tensor::cat(&[voxel.weight(), &bias.unsqueeze(1)?], 1)?;
             let g = gate.forward(&u)?.reshape((b * t, c.voxel_skip))?;
             let x = patches.reshape((b * t, p * p * p, f))?;
-            let s = super::fused::voxel_skip(&x, &wb, &g, LRELU)?.reshape((b, t, p * p * p))?;
+            let s = super::fused::voxel_skip(&x, &wb, &g, LRELU)?;
+            let s = match c.trans_up {
+                1 => s.reshape((b, t, p * p * p))?,
+                // each voxel's term on its up^3 cells: (p, up) per axis merges into the token's p * up
+                up => s
+                    .reshape(vec![b, t, p, 1, p, 1, p, 1])?
+                    .broadcast_as(vec![b, t, p, up, p, up, p, up])?
+                    .contiguous()?
+                    .reshape((b, t, (p * up).pow(3)))?,
+            };
             logits = (logits + s)?;
         }
+        // on the action grid: with trans_up, each token has (p * up)^3 cells of an (n * up)^3 grid
+        let (n, p) = (c.action_grid(), p * c.trans_up);
         let translation =
             logits.reshape(vec![b, q, q, q, p, p, p])?.permute(vec![0, 1, 4, 2, 5, 3, 6])?.reshape((b, n * n * n))?;
         // pooled features: max over tokens and over latents (and the target token's features)
@@ -606,6 +617,40 @@ mod tests {
         let own = (after[idx] - before[idx]).abs();
         let others = (0..before.len()).filter(|&j| j != idx).map(|j| (after[j] - before[j]).abs()).fold(0.0, f64::max);
         assert!(own > 1e-6 && others == 0.0, "own logit moved {own}, another {others}");
+    }
+
+    /// `trans_up = 2`: the translation names cells of a (2 grid)^3 grid, and through the voxel
+    /// skip (patch embedding zeroed) a voxel's contents move exactly its own 8 cells' logits.
+    #[test]
+    fn trans_up_gives_each_voxel_its_eight_cells() {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig { trans_up: 2, local_head: true, ..ModelConfig::tiny() };
+        assert_eq!(cfg.action_grid(), 32);
+        let map = VarMap::new();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+        let (v, p, l, _) = batch(&cfg, 2, &dev);
+        let (v, p, l) =
+            (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        let out = m.forward(&v, &p, &l, None).unwrap();
+        assert_eq!(out.translation.dims(), &[2, 32 * 32 * 32]);
+        let patch = map.data().lock().unwrap().get("patch.weight").unwrap().clone();
+        patch.set(&patch.as_tensor().zeros_like().unwrap()).unwrap();
+        let (n, na) = (cfg.grid, cfg.action_grid());
+        let logits = |v: &Tensor| -> Vec<f64> {
+            m.forward(v, &p, &l, None).unwrap().translation.get(0).unwrap().to_vec1().unwrap()
+        };
+        let before = logits(&v);
+        let mut flat: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
+        let (x, y, z) = (5, 2, 11);
+        for c in 0..CHANNELS {
+            flat[c * n * n * n + (x * n + y) * n + z] += 3.0;
+        }
+        let after = logits(&Tensor::from_vec(flat, v.shape(), &dev).unwrap());
+        for (i, (a, b)) in after.iter().zip(&before).enumerate() {
+            let (cx, cy, cz) = (i / (na * na), i / na % na, i % na);
+            let own = (cx / 2, cy / 2, cz / 2) == (x, y, z);
+            assert_eq!((a - b).abs() > 1e-9, own, "cell ({cx}, {cy}, {cz}) moved: {}", a - b);
+        }
     }
 
     /// `token_conv`: the neighbour index of a 4^3 token grid, and the translation loss's

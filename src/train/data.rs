@@ -173,13 +173,16 @@ pub struct Batch {
 /// Draws samples and builds batches on one grid.
 pub struct Batcher {
     pub spec: GridSpec,
+    /// The grid the translation targets are named on (`ModelConfig::action_grid`).
+    pub action: GridSpec,
     grid: VoxelGrid,
 }
 
 impl Batcher {
-    pub fn new(grid: usize) -> Result<Batcher> {
+    /// Voxelises on `grid`^3 and names targets on `action_grid`^3 (the same workspace).
+    pub fn new(grid: usize, action_grid: usize) -> Result<Batcher> {
         let spec = GridSpec::rlbench(grid)?;
-        Ok(Batcher { spec, grid: VoxelGrid::new(spec) })
+        Ok(Batcher { spec, action: GridSpec::rlbench(action_grid)?, grid: VoxelGrid::new(spec) })
     }
 
     /// One sample of `data[skill]`, augmented when asked (a target outside the grid after all
@@ -200,7 +203,7 @@ impl Batcher {
             Some(range) => crate::data::augment::augment_in(rng, &self.spec, &mut points, &pair.action, range).0,
             None => pair.action,
         };
-        let bins = ActionBins::new(self.spec);
+        let bins = ActionBins::new(self.action);
         let Some(target) = bins.discretize(&action) else {
             bail!("{}: a keyframe target at {:?} lies outside the workspace grid", ep.file.display(), action.position);
         };
@@ -237,8 +240,9 @@ impl Batcher {
     }
 }
 
-/// Stack samples into tensors.
-pub fn to_batch(samples: Vec<Sample>, grid: usize, lang_len: usize, dev: &Device) -> Result<Batch> {
+/// Stack samples into tensors: voxels on `grid`^3, translation targets as flat indices into
+/// `action_grid`^3.
+pub fn to_batch(samples: Vec<Sample>, grid: usize, action_grid: usize, lang_len: usize, dev: &Device) -> Result<Batch> {
     let b = samples.len();
     let n3 = grid * grid * grid;
     let mut vox = Vec::with_capacity(b * CHANNELS * n3);
@@ -253,7 +257,7 @@ pub fn to_batch(samples: Vec<Sample>, grid: usize, lang_len: usize, dev: &Device
         }
         lang.extend_from_slice(&s.lang.tokens);
         let t = &s.target;
-        tv.push(((t.voxel[0] * grid + t.voxel[1]) * grid + t.voxel[2]) as u32);
+        tv.push(((t.voxel[0] * action_grid + t.voxel[1]) * action_grid + t.voxel[2]) as u32);
         tr.extend(t.rotation.iter().map(|&r| r as u32));
         tg.push(t.gripper_open as u32);
         tc.push(t.ignore_collisions as u32);

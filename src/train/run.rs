@@ -112,7 +112,7 @@ pub fn batch_grads(
     let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
         let share = part.len() as f64 / b as f64;
         let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
-        let batch = to_batch(part, cfg.grid, cfg.lang_len, &dev)?;
+        let batch = to_batch(part, cfg.grid, cfg.action_grid(), cfg.lang_len, &dev)?;
         let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
         let at = Some(&batch.targets.voxel);
         let out = policy.model.forward_at(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref(), at)?;
@@ -469,7 +469,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     }
 
     let mut cache: BTreeMap<String, SkillData> = BTreeMap::new();
-    let mut batcher = Batcher::new(cfg.grid)?;
+    let mut batcher = Batcher::new(cfg.grid, cfg.action_grid())?;
     let mut done_this_process = 0u64;
     let t = &setting.train;
     while state.stage < setting.stages.len() {
