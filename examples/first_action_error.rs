@@ -9,7 +9,6 @@
 //! (episode e of a skill is seed e, variation e mod variations), which tells a policy that does not
 //! generalise from one whose observations differ between recording and evaluation.
 use nbagent::config::SimConfig;
-use nbagent::model::policy::Policy;
 use nbagent::sim::tasks::{suite, Suite};
 use nbagent::sim::{CameraRig, Frame, Renderer};
 use nbagent::train::checkpoint;
@@ -22,9 +21,7 @@ fn main() {
     let episodes: usize = args.get(3).map_or(12, |s| s.parse().expect("episodes: a number"));
     let first_seed: u64 =
         args.get(4).map_or(nbagent::eval::TEST_SEED_BASE, |s| s.parse().expect("first seed: a number"));
-    let st = checkpoint::read_state(Path::new(&dir)).unwrap();
-    let mut p = Policy::new(&st.model, st.sep, 0).unwrap();
-    checkpoint::load_policy(Path::new(&dir), &mut p).unwrap();
+    let (p, _) = checkpoint::open_policy(Path::new(&dir)).unwrap();
     let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
     let sim = SimConfig::default_preset();
     let rig = CameraRig::from_config(&sim.cameras);

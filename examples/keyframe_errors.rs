@@ -9,7 +9,6 @@
 //!     cargo run --release --example keyframe_errors -- <checkpoint dir> [kitchen|living_room] [episodes] [first seed]
 use nbagent::config::SimConfig;
 use nbagent::data::record::record_expert;
-use nbagent::model::policy::Policy;
 use nbagent::sim::tasks::{suite, Suite};
 use nbagent::train::checkpoint;
 use nbagent::train::data::TrainEpisode;
@@ -22,9 +21,7 @@ fn main() {
     let episodes: usize = args.get(3).map_or(12, |s| s.parse().expect("episodes: a number"));
     let first_seed: u64 =
         args.get(4).map_or(nbagent::eval::TEST_SEED_BASE, |s| s.parse().expect("first seed: a number"));
-    let st = checkpoint::read_state(Path::new(&dir)).unwrap();
-    let mut p = Policy::new(&st.model, st.sep, 0).unwrap();
-    checkpoint::load_policy(Path::new(&dir), &mut p).unwrap();
+    let (p, _) = checkpoint::open_policy(Path::new(&dir)).unwrap();
     let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
     let sim = SimConfig::default_preset();
     let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();

@@ -45,9 +45,7 @@ fn run_setting(run: &Path) -> Result<Setting> {
 
 /// The policy of a checkpoint and the skill that opened each of its SEP slots (for oracle routing).
 fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>)> {
-    let st = checkpoint::read_state(dir)?;
-    let mut p = Policy::new(&st.model, st.sep, 0)?;
-    checkpoint::load_policy(dir, &mut p)?;
+    let (p, st) = checkpoint::open_policy(dir)?;
     let owners = serde_json::from_value(st.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
     Ok((p, owners))
 }

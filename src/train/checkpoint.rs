@@ -125,6 +125,15 @@ pub fn read_state(dir: &Path) -> Result<State> {
     Ok(st)
 }
 
+/// The policy of checkpoint `dir`, built at the model size and SEP its state records, with its
+/// weights and bank loaded; and that state.
+pub fn open_policy(dir: &Path) -> Result<(Policy, State)> {
+    let st = read_state(dir)?;
+    let mut p = Policy::new(&st.model, st.sep, 0)?;
+    load_policy(dir, &mut p)?;
+    Ok((p, st))
+}
+
 /// Load weights (and the bank) of checkpoint `dir` into `policy`; refuse another model size.
 pub fn load_policy(dir: &Path, policy: &mut Policy) -> Result<State> {
     let st = read_state(dir)?;
