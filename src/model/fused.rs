@@ -10,6 +10,7 @@ use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
 use rayon::prelude::*;
+use crate::voxel::CHANNELS;
 
 /// Rows at or above this many elements in all are split across threads.
 pub(crate) const PAR_MIN: usize = 1 << 15;
@@ -629,6 +630,285 @@ fn skip_bwd_rows<T: Real, const K: usize>(
     }
 }
 
+/// [`skip_fwd_rows`] for a compile-time channel count `F` (the voxel grid's [`CHANNELS`]): the
+/// weights are held in registers across voxels. The same operations in the same order, so the
+/// same bits.
+#[inline(always)]
+fn skip_fwd_rows_f<T: Real, const K: usize, const F: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
+    let (w, b) = skip_weights::<T, K, F>(wt);
+    for ((orow, xr), gr) in o.chunks_exact_mut(p).zip(x.chunks_exact(p * F)).zip(g.chunks_exact(K)) {
+        for (ov, xv) in orow.iter_mut().zip(xr.chunks_exact(F)) {
+            let mut h = skip_pre_f(&w, &b, xv);
+            for (hj, &gj) in h.iter_mut().zip(gr) {
+                let a = if *hj > T::zero() { *hj } else { slope * *hj };
+                *hj = gj * a;
+            }
+            *ov = sum8(K, |j| h[j]);
+        }
+    }
+}
+
+#[inline(always)]
+fn skip_weights<T: Real, const K: usize, const F: usize>(wt: &[T]) -> ([[T; K]; F], [T; K]) {
+    let mut w = [[T::zero(); K]; F];
+    for (wc, src) in w.iter_mut().zip(wt.chunks_exact(K)) {
+        wc.copy_from_slice(src);
+    }
+    (w, wt[F * K..(F + 1) * K].try_into().expect("K wide"))
+}
+
+#[inline(always)]
+fn skip_pre_f<T: Real, const K: usize, const F: usize>(w: &[[T; K]; F], b: &[T; K], xv: &[T]) -> [T; K] {
+    let mut h = *b;
+    for (wc, &xc) in w.iter().zip(xv) {
+        for (hj, &wj) in h.iter_mut().zip(wc) {
+            *hj = *hj + wj * xc;
+        }
+    }
+    h
+}
+
+/// [`skip_bwd_rows`] (without `dx`) for a compile-time channel count `F`: the weight gradient is
+/// summed in registers over the chunk's voxels and added to `dwt` once, which is zero on entry,
+/// so the sums are those of [`skip_bwd_rows`] in the same order, to the bit.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn skip_bwd_rows_f<T: Real, const K: usize, const F: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    dg: &mut [T],
+    dwt: &mut [T],
+    p: usize,
+    slope: T,
+) {
+    let (w, b) = skip_weights::<T, K, F>(wt);
+    let mut aw = [[T::zero(); K]; F];
+    let mut ab = [T::zero(); K];
+    for (((dgr, gr), xr), gor) in dg.chunks_exact_mut(K).zip(g.chunks_exact(K)).zip(x.chunks_exact(p * F)).zip(go.chunks_exact(p)) {
+        let mut adg: [T; K] = (&*dgr).try_into().expect("K wide");
+        for (xv, &gv) in xr.chunks_exact(F).zip(gor) {
+            let h = skip_pre_f(&w, &b, xv);
+            let mut dh = [T::zero(); K];
+            for j in 0..K {
+                let pos = h[j] > T::zero();
+                let a = if pos { h[j] } else { slope * h[j] };
+                let da = if pos { T::one() } else { slope };
+                adg[j] = adg[j] + gv * a;
+                dh[j] = gv * gr[j] * da;
+            }
+            for (awc, &xc) in aw.iter_mut().zip(xv) {
+                for (a, &dhj) in awc.iter_mut().zip(&dh) {
+                    *a = *a + dhj * xc;
+                }
+            }
+            for (a, &dhj) in ab.iter_mut().zip(&dh) {
+                *a = *a + dhj;
+            }
+        }
+        dgr.copy_from_slice(&adg);
+    }
+    for (dst, awc) in dwt.chunks_exact_mut(K).zip(aw.iter().chain(std::iter::once(&ab))) {
+        for (d, &a) in dst.iter_mut().zip(awc) {
+            *d = *d + a;
+        }
+    }
+}
+
+// The kernels above compiled for AVX-512 (a row of 16 f32 features is one register, and the
+// skip's weights and their gradient sums fit in the 32 registers) or AVX2 + FMA, chosen at run
+// time. They are `target_feature` functions that the kernel is inlined into: a closure handed to
+// such a function is compiled without the features and ran as SSE.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+fn skip_fwd_avx512<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
+    skip_fwd_rows_f::<T, K, CHANNELS>(x, wt, g, o, p, slope)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+fn skip_fwd_avx2<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
+    skip_fwd_rows_f::<T, K, CHANNELS>(x, wt, g, o, p, slope)
+}
+
+fn skip_fwd_f<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx512() {
+            if K == 16 && T::DTYPE == candle_core::DType::F32 {
+                let slope = slope.to_f32().expect("f32");
+                // SAFETY: T is f32 (checked), so the slices are f32 slices of the same length;
+                // the CPU has AVX-512F (checked).
+                unsafe { skip16::fwd(as_f32(x), as_f32(wt), as_f32(g), as_f32_mut(o), p, slope) };
+                return;
+            }
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
+            return unsafe { skip_fwd_avx512::<T, K>(x, wt, g, o, p, slope) };
+        }
+        if has_avx2() {
+            // SAFETY: the CPU has AVX2 and FMA (checked).
+            return unsafe { skip_fwd_avx2::<T, K>(x, wt, g, o, p, slope) };
+        }
+    }
+    skip_fwd_rows_f::<T, K, CHANNELS>(x, wt, g, o, p, slope)
+}
+
+/// `x` as f32; only for `T::DTYPE == F32`.
+unsafe fn as_f32<T: Real>(x: &[T]) -> &[f32] {
+    debug_assert_eq!(T::DTYPE, candle_core::DType::F32);
+    unsafe { std::slice::from_raw_parts(x.as_ptr() as *const f32, x.len()) }
+}
+
+unsafe fn as_f32_mut<T: Real>(x: &mut [T]) -> &mut [f32] {
+    debug_assert_eq!(T::DTYPE, candle_core::DType::F32);
+    unsafe { std::slice::from_raw_parts_mut(x.as_mut_ptr() as *mut f32, x.len()) }
+}
+
+/// The shipped voxel skip (16 features over the 10 voxel channels, f32) in AVX-512 intrinsics:
+/// one register is one voxel's 16 features. The compiler's own vectorisation of
+/// [`skip_fwd_rows_f`] / [`skip_bwd_rows_f`] used 4-wide registers and spilled. Every lane does
+/// the scalar kernels' operations in their order (a multiply, then an add: no FMA), and the sum
+/// over the 16 features is [`sum8`]'s order, so the bits are the scalar kernels' bits (checked by
+/// `fused::tests::skip16_matches_the_scalar_kernels`).
+#[cfg(target_arch = "x86_64")]
+mod skip16 {
+    use super::CHANNELS;
+    use std::arch::x86_64::*;
+    const F: usize = CHANNELS;
+
+    #[inline(always)]
+    unsafe fn weights(wt: &[f32]) -> ([__m512; F], __m512) {
+        assert!(wt.len() >= (F + 1) * 16);
+        let mut w = [_mm512_setzero_ps(); F];
+        for (c, wc) in w.iter_mut().enumerate() {
+            *wc = unsafe { _mm512_loadu_ps(wt.as_ptr().add(c * 16)) };
+        }
+        (w, unsafe { _mm512_loadu_ps(wt.as_ptr().add(F * 16)) })
+    }
+
+    /// `h = b + sum_c w[c] x[c]`, added in channel order.
+    #[inline(always)]
+    unsafe fn pre(w: &[__m512; F], b: __m512, xv: &[f32]) -> __m512 {
+        let mut h = b;
+        for c in 0..F {
+            h = _mm512_add_ps(h, _mm512_mul_ps(w[c], _mm512_set1_ps(xv[c])));
+        }
+        h
+    }
+
+    /// [`super::sum8`] over the 16 lanes: partial sums `(0 + v[l]) + v[8 + l]`, then
+    /// `((a0 + a4) + (a1 + a5)) + ((a2 + a6) + (a3 + a7))`.
+    #[inline(always)]
+    unsafe fn sum16(v: __m512) -> f32 {
+        let lo = _mm512_castps512_ps256(v);
+        let hi = _mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(v)));
+        let acc = _mm256_add_ps(_mm256_add_ps(_mm256_setzero_ps(), lo), hi);
+        let s = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps::<1>(acc));
+        // s = (a0 + a4, a1 + a5, a2 + a6, a3 + a7)
+        let t = _mm_add_ps(s, _mm_shuffle_ps::<0b10_11_00_01>(s, s));
+        // t[0] = (a0 + a4) + (a1 + a5), t[2] = (a2 + a6) + (a3 + a7)
+        _mm_cvtss_f32(_mm_add_ss(t, _mm_movehl_ps(t, t)))
+    }
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    pub unsafe fn fwd(x: &[f32], wt: &[f32], g: &[f32], o: &mut [f32], p: usize, slope: f32) {
+        let (w, b) = unsafe { weights(wt) };
+        let (zero, sl) = (_mm512_setzero_ps(), _mm512_set1_ps(slope));
+        for ((orow, xr), gr) in o.chunks_exact_mut(p).zip(x.chunks_exact(p * F)).zip(g.chunks_exact(16)) {
+            let gv = unsafe { _mm512_loadu_ps(gr.as_ptr()) };
+            for (ov, xv) in orow.iter_mut().zip(xr.chunks_exact(F)) {
+                let h = unsafe { pre(&w, b, xv) };
+                let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(h, zero);
+                let a = _mm512_mask_blend_ps(pos, _mm512_mul_ps(sl, h), h);
+                *ov = unsafe { sum16(_mm512_mul_ps(gv, a)) };
+            }
+        }
+    }
+
+    #[target_feature(enable = "avx512f,avx2,fma")]
+    #[allow(clippy::too_many_arguments)]
+    pub unsafe fn bwd(x: &[f32], wt: &[f32], g: &[f32], go: &[f32], dg: &mut [f32], dwt: &mut [f32], p: usize, slope: f32) {
+        let (w, b) = unsafe { weights(wt) };
+        let (zero, one, sl) = (_mm512_setzero_ps(), _mm512_set1_ps(1.0), _mm512_set1_ps(slope));
+        let mut aw = [_mm512_setzero_ps(); F];
+        let mut ab = _mm512_setzero_ps();
+        for (((dgr, gr), xr), gor) in
+            dg.chunks_exact_mut(16).zip(g.chunks_exact(16)).zip(x.chunks_exact(p * F)).zip(go.chunks_exact(p))
+        {
+            let gvec = unsafe { _mm512_loadu_ps(gr.as_ptr()) };
+            let mut adg = unsafe { _mm512_loadu_ps(dgr.as_ptr()) };
+            for (xv, &gv) in xr.chunks_exact(F).zip(gor) {
+                let h = unsafe { pre(&w, b, xv) };
+                let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(h, zero);
+                let a = _mm512_mask_blend_ps(pos, _mm512_mul_ps(sl, h), h);
+                let da = _mm512_mask_blend_ps(pos, sl, one);
+                let gvv = _mm512_set1_ps(gv);
+                adg = _mm512_add_ps(adg, _mm512_mul_ps(gvv, a));
+                let dh = _mm512_mul_ps(_mm512_mul_ps(gvv, gvec), da);
+                for c in 0..F {
+                    aw[c] = _mm512_add_ps(aw[c], _mm512_mul_ps(dh, _mm512_set1_ps(xv[c])));
+                }
+                ab = _mm512_add_ps(ab, dh);
+            }
+            unsafe { _mm512_storeu_ps(dgr.as_mut_ptr(), adg) };
+        }
+        assert!(dwt.len() >= (F + 1) * 16);
+        for (c, a) in aw.iter().chain(std::iter::once(&ab)).enumerate() {
+            unsafe {
+                let d = dwt.as_mut_ptr().add(c * 16);
+                _mm512_storeu_ps(d, _mm512_add_ps(_mm512_loadu_ps(d), *a));
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+fn skip_bwd_avx512<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], go: &[T], dg: &mut [T], dwt: &mut [T], p: usize, slope: T) {
+    skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+fn skip_bwd_avx2<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], go: &[T], dg: &mut [T], dwt: &mut [T], p: usize, slope: T) {
+    skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn skip_bwd_f<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], go: &[T], dg: &mut [T], dwt: &mut [T], p: usize, slope: T) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if has_avx512() {
+            if K == 16 && T::DTYPE == candle_core::DType::F32 {
+                let slope = slope.to_f32().expect("f32");
+                // SAFETY: as in `skip_fwd_f`.
+                unsafe { skip16::bwd(as_f32(x), as_f32(wt), as_f32(g), as_f32(go), as_f32_mut(dg), as_f32_mut(dwt), p, slope) };
+                return;
+            }
+            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
+            return unsafe { skip_bwd_avx512::<T, K>(x, wt, g, go, dg, dwt, p, slope) };
+        }
+        if has_avx2() {
+            // SAFETY: the CPU has AVX2 and FMA (checked).
+            return unsafe { skip_bwd_avx2::<T, K>(x, wt, g, go, dg, dwt, p, slope) };
+        }
+    }
+    skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
+}
+
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && has_avx2())
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    false
+}
+
 /// `f()` compiled for AVX2 + FMA where the CPU has them (the inlined row kernels vectorise 8-wide),
 /// as [`each_row_best`] does for the row ops.
 #[inline(always)]
@@ -663,8 +943,13 @@ fn skip_fwd<T: Real>(x: &[T], wb: &[T], g: &[T], d: &SkipDims, slope: T) -> Vec<
     let SkipDims { p, f, k } = *d;
     let wt = skip_transpose(wb, d);
     let mut out = vec![T::zero(); x.len() / f];
-    let chunk =
-        |(o, (xc, gc)): (&mut [T], (&[T], &[T]))| best(|| by_width!(k, skip_fwd_rows, T, xc, &wt, gc, o, d, slope));
+    let chunk = |(o, (xc, gc)): (&mut [T], (&[T], &[T]))| {
+        if f == CHANNELS {
+            by_width!(k, skip_fwd_f, T, xc, &wt, gc, o, p, slope)
+        } else {
+            best(|| by_width!(k, skip_fwd_rows, T, xc, &wt, gc, o, d, slope))
+        }
+    };
     let (co, cx, cg) = (SKIP_ROWS * p, SKIP_ROWS * p * f, SKIP_ROWS * k);
     if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
         out.par_chunks_mut(co).zip(x.par_chunks(cx).zip(g.par_chunks(cg))).for_each(chunk);
@@ -696,7 +981,12 @@ fn skip_bwd<T: Real>(
         let rows = dgc.len() / k;
         let (xc, gc) = (&x[i * cx..i * cx + rows * p * f], &g[i * cg..i * cg + rows * k]);
         let goc = &go[i * co..i * co + rows * p];
-        best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope));
+        match dxc {
+            None if f == CHANNELS => {
+                by_width!(k, skip_bwd_f, T, xc, &wt, gc, goc, dgc, &mut dwt, p, slope)
+            }
+            dxc => best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope)),
+        }
         dwt
     };
     let par = x.len() >= PAR_MIN && rayon::current_num_threads() > 1;
@@ -815,6 +1105,46 @@ mod tests {
         for (x, y) in a.iter().zip(&b) {
             assert!((x - y).abs() < tol, "{x} vs {y}");
         }
+    }
+
+    /// The AVX-512 kernels of the shipped skip (and the compile-time-channel kernels) give the bits
+    /// of the plain scalar kernels, forward and backward, including negative pre-activations (the
+    /// leaky slope) and several chunks of rows.
+    #[test]
+    fn skip16_matches_the_scalar_kernels() {
+        let (rows, p, f, k) = (2 * SKIP_ROWS + 5, 27, CHANNELS, 16);
+        let val = |i: usize, a: f32| (i as f32 * a).sin() * 1.3;
+        let x: Vec<f32> = (0..rows * p * f).map(|i| val(i, 0.37)).collect();
+        let wb: Vec<f32> = (0..k * (f + 1)).map(|i| val(i, 1.91) * 0.5).collect();
+        let g: Vec<f32> = (0..rows * k).map(|i| val(i, 0.53)).collect();
+        let go: Vec<f32> = (0..rows * p).map(|i| val(i, 0.71)).collect();
+        let d = SkipDims { p, f, k };
+        let wt = skip_transpose(&wb, &d);
+        let slope = 0.02f32;
+        // scalar references, one chunk of rows as skip_fwd / skip_bwd take them
+        let mut want_o = vec![0f32; rows * p];
+        skip_fwd_rows::<f32, 16>(&x, &wt, &g, &mut want_o, &d, slope);
+        let mut want_dg = vec![0f32; rows * k];
+        let mut want_dw = vec![0f32; (f + 1) * k];
+        skip_bwd_rows::<f32, 16>(&x, &wt, &g, &go, None, &mut want_dg, &mut want_dw, &d, slope);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert!(want_o.iter().any(|&v| v < 0.0) && want_o.iter().any(|&v| v > 0.0));
+        // the dispatching kernels (AVX-512 intrinsics where the CPU has it)
+        let mut o = vec![0f32; rows * p];
+        skip_fwd_f::<f32, 16>(&x, &wt, &g, &mut o, p, slope);
+        assert_eq!(bits(&o), bits(&want_o));
+        let (mut dg, mut dw) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k]);
+        skip_bwd_f::<f32, 16>(&x, &wt, &g, &go, &mut dg, &mut dw, p, slope);
+        assert_eq!(bits(&dg), bits(&want_dg));
+        assert_eq!(bits(&dw), bits(&want_dw));
+        // the compile-time-channel kernels without intrinsics
+        let mut o = vec![0f32; rows * p];
+        skip_fwd_rows_f::<f32, 16, CHANNELS>(&x, &wt, &g, &mut o, p, slope);
+        assert_eq!(bits(&o), bits(&want_o));
+        let (mut dg, mut dw) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k]);
+        skip_bwd_rows_f::<f32, 16, CHANNELS>(&x, &wt, &g, &go, &mut dg, &mut dw, p, slope);
+        assert_eq!(bits(&dg), bits(&want_dg));
+        assert_eq!(bits(&dw), bits(&want_dw));
     }
 
     #[test]
