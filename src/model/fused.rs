@@ -6,11 +6,11 @@
 //! on the thread count, so the bits do not either. Gradients are checked against finite
 //! differences in `layers.rs`.
 
+use crate::voxel::CHANNELS;
 use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
 use rayon::prelude::*;
-use crate::voxel::CHANNELS;
 
 /// Rows at or above this many elements in all are split across threads.
 pub(crate) const PAR_MIN: usize = 1 << 15;
@@ -634,7 +634,14 @@ fn skip_bwd_rows<T: Real, const K: usize>(
 /// weights are held in registers across voxels. The same operations in the same order, so the
 /// same bits.
 #[inline(always)]
-fn skip_fwd_rows_f<T: Real, const K: usize, const F: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
+fn skip_fwd_rows_f<T: Real, const K: usize, const F: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    o: &mut [T],
+    p: usize,
+    slope: T,
+) {
     let (w, b) = skip_weights::<T, K, F>(wt);
     for ((orow, xr), gr) in o.chunks_exact_mut(p).zip(x.chunks_exact(p * F)).zip(g.chunks_exact(K)) {
         for (ov, xv) in orow.iter_mut().zip(xr.chunks_exact(F)) {
@@ -686,7 +693,9 @@ fn skip_bwd_rows_f<T: Real, const K: usize, const F: usize>(
     let (w, b) = skip_weights::<T, K, F>(wt);
     let mut aw = [[T::zero(); K]; F];
     let mut ab = [T::zero(); K];
-    for (((dgr, gr), xr), gor) in dg.chunks_exact_mut(K).zip(g.chunks_exact(K)).zip(x.chunks_exact(p * F)).zip(go.chunks_exact(p)) {
+    for (((dgr, gr), xr), gor) in
+        dg.chunks_exact_mut(K).zip(g.chunks_exact(K)).zip(x.chunks_exact(p * F)).zip(go.chunks_exact(p))
+    {
         let mut adg: [T; K] = (&*dgr).try_into().expect("K wide");
         for (xv, &gv) in xr.chunks_exact(F).zip(gor) {
             let h = skip_pre_f(&w, &b, xv);
@@ -828,7 +837,16 @@ mod skip16 {
 
     #[target_feature(enable = "avx512f,avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn bwd(x: &[f32], wt: &[f32], g: &[f32], go: &[f32], dg: &mut [f32], dwt: &mut [f32], p: usize, slope: f32) {
+    pub unsafe fn bwd(
+        x: &[f32],
+        wt: &[f32],
+        g: &[f32],
+        go: &[f32],
+        dg: &mut [f32],
+        dwt: &mut [f32],
+        p: usize,
+        slope: f32,
+    ) {
         let (w, b) = unsafe { weights(wt) };
         let (zero, one, sl) = (_mm512_setzero_ps(), _mm512_set1_ps(1.0), _mm512_set1_ps(slope));
         let mut aw = [_mm512_setzero_ps(); F];
@@ -866,26 +884,55 @@ mod skip16 {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-fn skip_bwd_avx512<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], go: &[T], dg: &mut [T], dwt: &mut [T], p: usize, slope: T) {
+fn skip_bwd_avx512<T: Real, const K: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    dg: &mut [T],
+    dwt: &mut [T],
+    p: usize,
+    slope: T,
+) {
     skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-fn skip_bwd_avx2<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], go: &[T], dg: &mut [T], dwt: &mut [T], p: usize, slope: T) {
+fn skip_bwd_avx2<T: Real, const K: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    dg: &mut [T],
+    dwt: &mut [T],
+    p: usize,
+    slope: T,
+) {
     skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
 }
 
 #[allow(clippy::too_many_arguments)]
-fn skip_bwd_f<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], go: &[T], dg: &mut [T], dwt: &mut [T], p: usize, slope: T) {
+fn skip_bwd_f<T: Real, const K: usize>(
+    x: &[T],
+    wt: &[T],
+    g: &[T],
+    go: &[T],
+    dg: &mut [T],
+    dwt: &mut [T],
+    p: usize,
+    slope: T,
+) {
     #[cfg(target_arch = "x86_64")]
     {
         if has_avx512() {
             if K == 16 && T::DTYPE == candle_core::DType::F32 {
                 let slope = slope.to_f32().expect("f32");
                 // SAFETY: as in `skip_fwd_f`.
-                unsafe { skip16::bwd(as_f32(x), as_f32(wt), as_f32(g), as_f32(go), as_f32_mut(dg), as_f32_mut(dwt), p, slope) };
+                unsafe {
+                    skip16::bwd(as_f32(x), as_f32(wt), as_f32(g), as_f32(go), as_f32_mut(dg), as_f32_mut(dwt), p, slope)
+                };
                 return;
             }
             // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
@@ -1070,8 +1117,14 @@ impl CustomOp3 for VoxelSkip {
         let with_dx = x.track_op();
         macro_rules! run {
             ($t:ty, $slope:expr) => {{
+                // the voxels are read in place (a copy of them was 2% of a step at 64^3)
+                let x = x.contiguous()?;
+                let (xs, xl) = x.storage_and_layout();
+                let candle_core::Storage::Cpu(xs) = &*xs else {
+                    candle_core::bail!("voxel skip bwd: not a CPU tensor");
+                };
                 let (dx, dwb, dg) =
-                    skip_bwd::<$t>(&to_vec(x)?, &to_vec(wb)?, &to_vec(g)?, &to_vec(&grad)?, &d, $slope, with_dx);
+                    skip_bwd::<$t>(slice(xs, xl)?, &to_vec(wb)?, &to_vec(g)?, &to_vec(&grad)?, &d, $slope, with_dx);
                 (
                     dx.map(|dx| Tensor::from_vec(dx, x.shape(), &dev)).transpose()?,
                     Tensor::from_vec(dwb, wb.shape(), &dev)?,

@@ -146,6 +146,45 @@ impl Group {
 /// Fourier bands per axis of [`fourier_positions`] at most: frequencies pi, 2 pi, 4 pi, 8 pi over the grid.
 pub const FOURIER_BANDS: usize = 4;
 
+/// The channel-first grid `[b, f, n, n, n]` in patches of `p^3` voxels, channels last:
+/// `[b, q, q, q, p, p, p, f]` with `q = n / p` (the token order of the perceiver). For data (the
+/// observed voxels, which need no gradient) a direct loop that reads each channel's rows in
+/// order; candle's 8-D strided copy was 4-5% of a training step at 64^3. A tracked input (the
+/// gradient checks) takes the reshape-permute composition, which has a backward.
+pub fn patchify(voxels: &Tensor, p: usize) -> Result<Tensor> {
+    let (b, f, n, _, _) = voxels.dims5()?;
+    let q = n / p;
+    if voxels.track_op() || voxels.dtype() != candle_core::DType::F32 {
+        return voxels
+            .reshape(vec![b, f, q, p, q, p, q, p])?
+            .permute(vec![0, 2, 4, 6, 3, 5, 7, 1])?
+            .contiguous()?
+            .reshape(vec![b, q, q, q, p, p, p, f]);
+    }
+    let src = voxels.flatten_all()?.to_vec1::<f32>()?;
+    let n3 = n * n * n;
+    let mut dst = vec![0f32; src.len()];
+    for bi in 0..b {
+        let s = &src[bi * f * n3..(bi + 1) * f * n3];
+        let d = &mut dst[bi * f * n3..(bi + 1) * f * n3];
+        for x in 0..n {
+            let (qx, px) = (x / p, x % p);
+            for y in 0..n {
+                let (qy, py) = (y / p, y % p);
+                for z in 0..n {
+                    let (qz, pz) = (z / p, z % p);
+                    let at = ((((qx * q + qy) * q + qz) * p + px) * p + py) * p + pz;
+                    let from = (x * n + y) * n + z;
+                    for (c, o) in d[at * f..(at + 1) * f].iter_mut().enumerate() {
+                        *o = s[c * n3 + from];
+                    }
+                }
+            }
+        }
+    }
+    Tensor::from_vec(dst, vec![b, q, q, q, p, p, p, f], voxels.device())
+}
+
 /// Bands per axis for a config: at most [`FOURIER_BANDS`], as many as fit in the token (6 channels
 /// a band), and none finer than one half-cycle per token (`2^k <= q`).
 pub fn fourier_bands(cfg: &ModelConfig) -> usize {
@@ -356,10 +395,7 @@ impl PerceiverIO {
         let q = n / p;
         let t = c.tokens();
         // patchify the channel-first grid: [b, f, q, p, q, p, q, p] -> [b, q, q, q, p, p, p, f] -> [b, t, p^3 f]
-        let patches = voxels
-            .reshape(vec![b, f, q, p, q, p, q, p])?
-            .permute(vec![0, 2, 4, 6, 3, 5, 7, 1])?
-            .reshape((b, t, p * p * p * f))?;
+        let patches = patchify(voxels, p)?.reshape((b, t, p * p * p * f))?;
         let vox_tokens = lrelu(&self.patch.forward(&patches)?)?;
         let prop = lrelu(&self.proprio.forward(proprio)?)?.unsqueeze(1)?.broadcast_as((b, t, c.token_dim / 2))?;
         let tokens = Tensor::cat(&[&vox_tokens, &prop.contiguous()?], D::Minus1)?;
@@ -496,6 +532,27 @@ mod tests {
     use crate::train::{Lamb, LambConfig};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    /// The direct patchify loop (data) gives exactly the reshape-permute composition (tracked).
+    #[test]
+    fn patchify_loop_equals_the_composition() {
+        let dev = Device::Cpu;
+        for (n, p) in [(8, 2), (8, 4), (12, 3)] {
+            let vox = Tensor::arange(0f32, (2 * CHANNELS * n * n * n) as f32, &dev)
+                .unwrap()
+                .reshape((2, CHANNELS, n, n, n))
+                .unwrap();
+            let fast = patchify(&vox, p).unwrap();
+            let var = candle_core::Var::from_tensor(&vox).unwrap();
+            let slow = patchify(var.as_tensor(), p).unwrap();
+            assert_eq!(fast.dims(), slow.dims());
+            let (a, b): (Vec<f32>, Vec<f32>) =
+                (fast.flatten_all().unwrap().to_vec1().unwrap(), slow.flatten_all().unwrap().to_vec1().unwrap());
+            assert_eq!(a, b, "n {n}, p {p}");
+            // token (0, 0, 1), voxel (0, 0, 0), channel 1: grid voxel (0, 0, p) of channel 1
+            assert_eq!(a[p * p * p * CHANNELS + 1], (n * n * n + p) as f32);
+        }
+    }
 
     fn batch(cfg: &ModelConfig, b: usize, dev: &Device) -> (Tensor, Tensor, Tensor, QTargets) {
         let n = cfg.grid;
