@@ -67,6 +67,15 @@ pub struct ModelConfig {
     /// Absent means 1, what checkpoints written before the option existed were trained with.
     #[serde(default = "default_trans_up")]
     pub trans_up: usize,
+    /// Width (standard deviation, in cells of the action grid) of a Gaussian translation target
+    /// (0 = PerAct's one-hot cross-entropy). With `s > 0` the translation loss is the
+    /// cross-entropy against a Gaussian over the cells within `2 s` of the demonstrated one,
+    /// normalised to sum to one (RVT's heatmap target), so a prediction one cell off costs less
+    /// than one across the table. A training-loss key kept with the model because the policy's
+    /// loss reads it. Absent means 0, what checkpoints written before the option existed were
+    /// trained with.
+    #[serde(default)]
+    pub trans_sigma: f64,
 }
 
 fn default_trans_up() -> usize {
@@ -129,6 +138,9 @@ impl ModelConfig {
         check_range(src, "depth", self.depth, 0, 32)?;
         check_range(src, "token_conv", self.token_conv, 0, 256)?;
         check_range(src, "trans_up", self.trans_up, 1, 2)?;
+        if !(0.0..=4.0).contains(&self.trans_sigma) {
+            return Err(src.invalid("trans_sigma", self.trans_sigma, "0 (one-hot) to 4 cells"));
+        }
         let widths = crate::model::fused::SKIP_WIDTHS;
         if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
             return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));

@@ -500,6 +500,52 @@ impl PerceiverIO {
     }
 }
 
+/// The Gaussian target of one demonstrated cell `v` on an `n^3` grid: `(cell, weight)` for the
+/// cells within `2 sigma` of it (a ball, cut at the grid's faces), weights
+/// `exp(-d^2 / (2 sigma^2))` normalised to sum to one.
+pub fn gaussian_target(v: usize, n: usize, sigma: f64) -> Vec<(usize, f64)> {
+    let r = (2.0 * sigma).floor() as i64;
+    let (x, y, z) = ((v / (n * n)) as i64, (v / n % n) as i64, (v % n) as i64);
+    let mut cells = Vec::new();
+    for dx in -r..=r {
+        for dy in -r..=r {
+            for dz in -r..=r {
+                let d2 = (dx * dx + dy * dy + dz * dz) as f64;
+                let (a, b, c) = (x + dx, y + dy, z + dz);
+                let inside = [a, b, c].iter().all(|&u| (0..n as i64).contains(&u));
+                if inside && d2 <= 4.0 * sigma * sigma {
+                    cells.push((((a * n as i64 + b) * n as i64 + c) as usize, (-d2 / (2.0 * sigma * sigma)).exp()));
+                }
+            }
+        }
+    }
+    let total: f64 = cells.iter().map(|c| c.1).sum();
+    cells.iter_mut().for_each(|c| c.1 /= total);
+    cells
+}
+
+/// Cross-entropy of translation logits `[b, n^3]` against [`gaussian_target`]s of the target
+/// cells, averaged over the batch.
+fn soft_translation_ce(logits: &Tensor, voxel: &Tensor, sigma: f64) -> Result<Tensor> {
+    let (b, cells) = logits.dims2()?;
+    let n = (cells as f64).cbrt().round() as usize;
+    if n * n * n != cells {
+        candle_core::bail!("translation logits of {cells} cells are not a cube");
+    }
+    let mut q = vec![0f64; b * cells];
+    for (i, &v) in voxel.to_vec1::<u32>()?.iter().enumerate() {
+        if v as usize >= cells {
+            candle_core::bail!("target cell {v} outside a {n}^3 grid");
+        }
+        for (c, w) in gaussian_target(v as usize, n, sigma) {
+            q[i * cells + c] = w;
+        }
+    }
+    let q = Tensor::from_vec(q, (b, cells), logits.device())?.to_dtype(logits.dtype())?;
+    let lsm = candle_nn::ops::log_softmax(logits, D::Minus1)?;
+    lsm.mul(&q)?.sum_all()?.neg()? / b as f64
+}
+
 /// PerAct's loss: cross-entropy of each head, summed, each averaged over the batch.
 pub fn q_loss(out: &QOutput, t: &QTargets) -> Result<Tensor> {
     let [a, b, c, d] = q_loss_parts(out, t)?;
@@ -508,8 +554,14 @@ pub fn q_loss(out: &QOutput, t: &QTargets) -> Result<Tensor> {
 
 /// The four terms of [`q_loss`]: translation, rotation (the three axes summed), gripper, collision.
 pub fn q_loss_parts(out: &QOutput, t: &QTargets) -> Result<[Tensor; 4]> {
+    q_loss_parts_soft(out, t, 0.0)
+}
+
+/// [`q_loss_parts`] with a Gaussian translation target of `sigma` cells (`trans_sigma`; 0 is
+/// the one-hot cross-entropy of [`q_loss_parts`]).
+pub fn q_loss_parts_soft(out: &QOutput, t: &QTargets, sigma: f64) -> Result<[Tensor; 4]> {
     let ce = candle_nn::loss::cross_entropy;
-    let trans = ce(&out.translation, &t.voxel)?;
+    let trans = if sigma > 0.0 { soft_translation_ce(&out.translation, &t.voxel, sigma)? } else { ce(&out.translation, &t.voxel)? };
     let mut rot: Option<Tensor> = None;
     for axis in 0..3 {
         let logits = out.rotation.narrow(1, axis, 1)?.squeeze(1)?.contiguous()?;

@@ -21,7 +21,7 @@ use crate::eval::metrics::Matrix;
 use crate::eval::report::{Compute, Results, RESULTS_FORMAT};
 use crate::eval::SkillEval;
 use crate::lang::TextEncoder;
-use crate::model::perceiver::q_loss_parts;
+use crate::model::perceiver::q_loss_parts_soft;
 use crate::model::policy::Policy;
 use crate::model::sep::Codes;
 use crate::strategy::{for_method, LossInput, Strategy};
@@ -116,7 +116,7 @@ pub fn batch_grads(
         let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
         let at = Some(&batch.targets.voxel);
         let out = policy.model.forward_at(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref(), at)?;
-        let parts = q_loss_parts(&out, &batch.targets)?;
+        let parts = q_loss_parts_soft(&out, &batch.targets, cfg.trans_sigma)?;
         let mut loss = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
         // the teacher only where the strategy's loss will read it (memory samples present)
         let t_out = match teacher {
