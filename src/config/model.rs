@@ -170,6 +170,12 @@ mod tests {
         assert!(err.contains("voxel_skip") && err.contains("12"), "{err}");
         let old: String = cpu.lines().filter(|l| !l.starts_with("voxel_skip")).collect::<Vec<_>>().join("\n");
         assert_eq!(ModelConfig::from_toml(&old, Path::new("old.toml")).unwrap().voxel_skip, 0);
+        // the Gaussian translation target: absent is one-hot, out of range is an error naming it
+        assert_eq!(ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap().trans_sigma, 0.0);
+        let sigma = |v: &str| ModelConfig::from_toml(&format!("{cpu}\ntrans_sigma = {v}\n"), Path::new("m.toml"));
+        assert_eq!(sigma("1.5").unwrap().trans_sigma, 1.5);
+        let err = sigma("9.0").unwrap_err().to_string();
+        assert!(err.contains("trans_sigma") && err.contains('9'), "{err}");
     }
 
     /// A model config (or a checkpoint's recorded one) written before `fourier_positions` existed

@@ -561,7 +561,11 @@ pub fn q_loss_parts(out: &QOutput, t: &QTargets) -> Result<[Tensor; 4]> {
 /// the one-hot cross-entropy of [`q_loss_parts`]).
 pub fn q_loss_parts_soft(out: &QOutput, t: &QTargets, sigma: f64) -> Result<[Tensor; 4]> {
     let ce = candle_nn::loss::cross_entropy;
-    let trans = if sigma > 0.0 { soft_translation_ce(&out.translation, &t.voxel, sigma)? } else { ce(&out.translation, &t.voxel)? };
+    let trans = if sigma > 0.0 {
+        soft_translation_ce(&out.translation, &t.voxel, sigma)?
+    } else {
+        ce(&out.translation, &t.voxel)?
+    };
     let mut rot: Option<Tensor> = None;
     for axis in 0..3 {
         let logits = out.rotation.narrow(1, axis, 1)?.squeeze(1)?.contiguous()?;
@@ -584,6 +588,58 @@ mod tests {
     use crate::train::{Lamb, LambConfig};
     use candle_core::{DType, Device};
     use candle_nn::VarMap;
+
+    /// The Gaussian translation target is a normalised ball of radius 2 sigma around the
+    /// demonstrated cell, cut at the grid's faces; with sigma < 0.5 it is the one-hot target and
+    /// the loss is PerAct's cross-entropy; its gradient is softmax minus the target, over b.
+    #[test]
+    fn gaussian_translation_target_and_its_gradient() {
+        let n = 8;
+        let v = (3 * n + 4) * n + 5;
+        let g = gaussian_target(v, n, 1.0);
+        // 1 + 6 (d^2 = 1) + 12 (2) + 8 (3) + 6 (4)
+        assert_eq!(g.len(), 33);
+        assert!((g.iter().map(|c| c.1).sum::<f64>() - 1.0).abs() < 1e-12);
+        let top = g.iter().cloned().fold((0, 0.0), |a, c| if c.1 > a.1 { c } else { a });
+        assert_eq!(top.0, v);
+        let w = |cell: usize| g.iter().find(|c| c.0 == cell).map(|c| c.1).unwrap();
+        assert!((w(v + 1) - w(v - 1)).abs() < 1e-15 && (w(v + n * n) - w(v - n)).abs() < 1e-15);
+        assert!((w(v + 1) / w(v) - (-0.5f64).exp()).abs() < 1e-12);
+        // in a corner only the octant inside the grid: 1 + 3 + 3 + 1 + 3
+        assert_eq!(gaussian_target(0, n, 1.0).len(), 11);
+        assert_eq!(gaussian_target(v, n, 0.4), vec![(v, 1.0)]);
+
+        let dev = Device::Cpu;
+        let b = 2;
+        let logits = candle_core::Var::from_tensor(
+            &Tensor::arange(0f64, (b * n * n * n) as f64, &dev)
+                .unwrap()
+                .affine(0.37, 0.0)
+                .unwrap()
+                .sin()
+                .unwrap()
+                .reshape((b, n * n * n))
+                .unwrap(),
+        )
+        .unwrap();
+        let target = Tensor::new(&[v as u32, 7], &dev).unwrap();
+        let hard = candle_nn::loss::cross_entropy(logits.as_tensor(), &target).unwrap().to_scalar::<f64>().unwrap();
+        let soft0 = soft_translation_ce(logits.as_tensor(), &target, 0.4).unwrap().to_scalar::<f64>().unwrap();
+        assert!((hard - soft0).abs() < 1e-12, "{hard} vs {soft0}");
+        let loss = soft_translation_ce(logits.as_tensor(), &target, 1.5).unwrap();
+        let grad = loss.backward().unwrap().get(logits.as_tensor()).unwrap().to_vec2::<f64>().unwrap();
+        let sm = candle_nn::ops::softmax(logits.as_tensor(), candle_core::D::Minus1).unwrap().to_vec2::<f64>().unwrap();
+        for (i, &t) in [v, 7].iter().enumerate() {
+            let mut q = vec![0f64; n * n * n];
+            for (c, wt) in gaussian_target(t, n, 1.5) {
+                q[c] = wt;
+            }
+            for c in 0..n * n * n {
+                let want = (sm[i][c] - q[c]) / b as f64;
+                assert!((grad[i][c] - want).abs() < 1e-12, "cell {c}: {} vs {want}", grad[i][c]);
+            }
+        }
+    }
 
     /// The direct patchify loop (data) gives exactly the reshape-permute composition (tracked).
     #[test]
