@@ -285,36 +285,72 @@ fn ln_fwd<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
 fn ln_bwd<T: Real>(x: &[T], w: &[T], g: &[T], eps: f64) -> (Vec<T>, Vec<T>, Vec<T>) {
     let d = w.len();
     let eps = <T as candle_core::WithDType>::from_f64(eps);
-    let n = <T as candle_core::WithDType>::from_f64(d as f64);
     let mut dx = vec![T::zero(); x.len()];
     // per-row dx in parallel; dw/db summed over rows afterwards in a fixed order
-    let row = |(dxr, (xr, gr)): (&mut [T], (&[T], &[T]))| {
-        let (mean, var) = mean_var(xr);
-        let inv = T::one() / (var + eps).sqrt();
-        let s1 = sum8(d, |i| gr[i] * w[i]);
-        let s2 = sum8(d, |i| gr[i] * w[i] * (xr[i] - mean) * inv);
-        let (m1, m2) = (s1 / n, s2 / n);
-        for i in 0..d {
-            let xh = (xr[i] - mean) * inv;
-            dxr[i] = inv * (gr[i] * w[i] - m1 - xh * m2);
-        }
-    };
+    let c = d * ROWS_PER_TASK;
+    let run = |(dxc, (xc, gc)): (&mut [T], (&[T], &[T]))| ln_bwd_best(xc, gc, w, eps, LnPart::Dx(dxc));
     if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
-        dx.par_chunks_mut(d).zip(x.par_chunks(d).zip(g.par_chunks(d))).for_each(row);
+        dx.par_chunks_mut(c).zip(x.par_chunks(c).zip(g.par_chunks(c))).for_each(run);
     } else {
-        dx.chunks_mut(d).zip(x.chunks(d).zip(g.chunks(d))).for_each(row);
+        dx.chunks_mut(c).zip(x.chunks(c).zip(g.chunks(c))).for_each(run);
     }
     let mut dw = vec![T::zero(); d];
     let mut db = vec![T::zero(); d];
-    for (xr, gr) in x.chunks(d).zip(g.chunks(d)) {
-        let (mean, var) = mean_var(xr);
-        let inv = T::one() / (var + eps).sqrt();
-        for i in 0..d {
-            dw[i] = dw[i] + gr[i] * (xr[i] - mean) * inv;
-            db[i] = db[i] + gr[i];
+    ln_bwd_best(x, g, w, eps, LnPart::Wb(&mut dw, &mut db));
+    (dx, dw, db)
+}
+
+/// What one pass of [`ln_bwd_rows`] computes.
+enum LnPart<'a, T> {
+    Dx(&'a mut [T]),
+    Wb(&'a mut [T], &'a mut [T]),
+}
+
+/// [`ln_bwd_rows`] compiled for AVX2 + FMA where the CPU has them: the rows are looped over
+/// inside the `target_feature` function, so they vectorise (a closure handed to it would not be).
+fn ln_bwd_best<T: Real>(x: &[T], g: &[T], w: &[T], eps: T, part: LnPart<'_, T>) {
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<T: Real>(x: &[T], g: &[T], w: &[T], eps: T, part: LnPart<'_, T>) {
+            ln_bwd_rows(x, g, w, eps, part)
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { avx2(x, g, w, eps, part) };
+        return;
+    }
+    ln_bwd_rows(x, g, w, eps, part)
+}
+
+#[inline(always)]
+fn ln_bwd_rows<T: Real>(x: &[T], g: &[T], w: &[T], eps: T, part: LnPart<'_, T>) {
+    let d = w.len();
+    let n = <T as candle_core::WithDType>::from_f64(d as f64);
+    match part {
+        LnPart::Dx(dx) => {
+            for (dxr, (xr, gr)) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d).zip(g.chunks_exact(d))) {
+                let (mean, var) = mean_var(xr);
+                let inv = T::one() / (var + eps).sqrt();
+                let s1 = sum8(d, |i| gr[i] * w[i]);
+                let s2 = sum8(d, |i| gr[i] * w[i] * (xr[i] - mean) * inv);
+                let (m1, m2) = (s1 / n, s2 / n);
+                for i in 0..d {
+                    let xh = (xr[i] - mean) * inv;
+                    dxr[i] = inv * (gr[i] * w[i] - m1 - xh * m2);
+                }
+            }
+        }
+        LnPart::Wb(dw, db) => {
+            for (xr, gr) in x.chunks_exact(d).zip(g.chunks_exact(d)) {
+                let (mean, var) = mean_var(xr);
+                let inv = T::one() / (var + eps).sqrt();
+                for i in 0..d {
+                    dw[i] = dw[i] + gr[i] * (xr[i] - mean) * inv;
+                    db[i] = db[i] + gr[i];
+                }
+            }
         }
     }
-    (dx, dw, db)
 }
 
 impl CustomOp3 for LayerNormOp {
@@ -348,13 +384,19 @@ impl CustomOp3 for LayerNormOp {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (shape, d, dev) = (x.shape().clone(), w.dim(0)?, x.device().clone());
+        // x and the gradient read in place
+        let (x, grad) = (x.contiguous()?, grad.contiguous()?);
+        let ((xs, xl), (gs, gl)) = (x.storage_and_layout(), grad.storage_and_layout());
+        let (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) = (&*xs, &*gs) else {
+            candle_core::bail!("layer norm bwd: not a CPU tensor");
+        };
         let (dx, dw, db) = match x.dtype() {
             DType::F32 => {
-                let (a, b, c) = ln_bwd::<f32>(&to_vec(x)?, &to_vec(w)?, &to_vec(grad)?, self.eps);
+                let (a, b, c) = ln_bwd::<f32>(slice(xs, xl)?, &to_vec(w)?, slice(gs, gl)?, self.eps);
                 (Tensor::from_vec(a, shape, &dev)?, Tensor::from_vec(b, d, &dev)?, Tensor::from_vec(c, d, &dev)?)
             }
             DType::F64 => {
-                let (a, b, c) = ln_bwd::<f64>(&to_vec(x)?, &to_vec(w)?, &to_vec(grad)?, self.eps);
+                let (a, b, c) = ln_bwd::<f64>(slice(xs, xl)?, &to_vec(w)?, slice(gs, gl)?, self.eps);
                 (Tensor::from_vec(a, shape, &dev)?, Tensor::from_vec(b, d, &dev)?, Tensor::from_vec(c, d, &dev)?)
             }
             dt => candle_core::bail!("layer norm bwd: dtype {dt:?}"),
@@ -450,15 +492,37 @@ fn geglu_fwd<T: Real>(x: &[T], h: usize) -> Vec<T> {
 }
 
 fn geglu_bwd<T: Real>(x: &[T], g: &[T], h: usize) -> Vec<T> {
-    // rows of [x (2h) | g (h)] -> dx (2h), so the shared row loop (AVX2, threads) applies
-    let mut packed = Vec::with_capacity(x.len() + g.len());
-    for (xr, gr) in x.chunks(2 * h).zip(g.chunks(h)) {
-        packed.extend_from_slice(xr);
-        packed.extend_from_slice(gr);
-    }
     let mut dx = vec![T::zero(); x.len()];
-    rows(&packed, 3 * h, &mut dx, 2 * h, |pr, dr| geglu_bwd_row(&pr[..2 * h], &pr[2 * h..], dr, h));
+    let run = |(dr, (xr, gr)): (&mut [T], (&[T], &[T]))| geglu_bwd_rows_best(xr, gr, dr, h);
+    // chunks of ROWS_PER_TASK rows of x (2h), g (h) and dx (2h), read in place
+    let (cx, cg) = (2 * h * ROWS_PER_TASK, h * ROWS_PER_TASK);
+    if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        dx.par_chunks_mut(cx).zip(x.par_chunks(cx).zip(g.par_chunks(cg))).for_each(run);
+    } else {
+        dx.chunks_mut(cx).zip(x.chunks(cx).zip(g.chunks(cg))).for_each(run);
+    }
     dx
+}
+
+/// [`geglu_bwd_row`] over consecutive rows, compiled for AVX2 + FMA where the CPU has them.
+fn geglu_bwd_rows_best<T: Real>(x: &[T], g: &[T], dx: &mut [T], h: usize) {
+    #[inline(always)]
+    fn each<T: Real>(x: &[T], g: &[T], dx: &mut [T], h: usize) {
+        for ((xr, gr), dr) in x.chunks_exact(2 * h).zip(g.chunks_exact(h)).zip(dx.chunks_exact_mut(2 * h)) {
+            geglu_bwd_row(xr, gr, dr, h);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<T: Real>(x: &[T], g: &[T], dx: &mut [T], h: usize) {
+            each(x, g, dx, h)
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { avx2(x, g, dx, h) };
+        return;
+    }
+    each(x, g, dx, h)
 }
 
 #[inline(always)]
@@ -500,9 +564,15 @@ impl CustomOp1 for Geglu {
     fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let h = arg.dim(candle_core::D::Minus1)? / 2;
         let (shape, dev) = (arg.shape().clone(), arg.device().clone());
+        // both read in place (copies of them were ~2% of a step)
+        let (arg, grad) = (arg.contiguous()?, grad.contiguous()?);
+        let ((xs, xl), (gs, gl)) = (arg.storage_and_layout(), grad.storage_and_layout());
+        let (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) = (&*xs, &*gs) else {
+            candle_core::bail!("geglu bwd: not a CPU tensor");
+        };
         let dx = match arg.dtype() {
-            DType::F32 => Tensor::from_vec(geglu_bwd::<f32>(&to_vec(arg)?, &to_vec(grad)?, h), shape, &dev)?,
-            DType::F64 => Tensor::from_vec(geglu_bwd::<f64>(&to_vec(arg)?, &to_vec(grad)?, h), shape, &dev)?,
+            DType::F32 => Tensor::from_vec(geglu_bwd::<f32>(slice(xs, xl)?, slice(gs, gl)?, h), shape, &dev)?,
+            DType::F64 => Tensor::from_vec(geglu_bwd::<f64>(slice(xs, xl)?, slice(gs, gl)?, h), shape, &dev)?,
             dt => candle_core::bail!("geglu bwd: dtype {dt:?}"),
         };
         Ok(Some(dx))
