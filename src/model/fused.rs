@@ -700,137 +700,10 @@ fn skip_bwd_rows<T: Real, const K: usize>(
     }
 }
 
-/// [`skip_fwd_rows`] for a compile-time channel count `F` (the voxel grid's [`CHANNELS`]): the
-/// weights are held in registers across voxels. The same operations in the same order, so the
-/// same bits.
-#[inline(always)]
-fn skip_fwd_rows_f<T: Real, const K: usize, const F: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    o: &mut [T],
-    p: usize,
-    slope: T,
-) {
-    let (w, b) = skip_weights::<T, K, F>(wt);
-    for ((orow, xr), gr) in o.chunks_exact_mut(p).zip(x.chunks_exact(p * F)).zip(g.chunks_exact(K)) {
-        for (ov, xv) in orow.iter_mut().zip(xr.chunks_exact(F)) {
-            let mut h = skip_pre_f(&w, &b, xv);
-            for (hj, &gj) in h.iter_mut().zip(gr) {
-                let a = if *hj > T::zero() { *hj } else { slope * *hj };
-                *hj = gj * a;
-            }
-            *ov = sum8(K, |j| h[j]);
-        }
-    }
-}
-
-#[inline(always)]
-fn skip_weights<T: Real, const K: usize, const F: usize>(wt: &[T]) -> ([[T; K]; F], [T; K]) {
-    let mut w = [[T::zero(); K]; F];
-    for (wc, src) in w.iter_mut().zip(wt.chunks_exact(K)) {
-        wc.copy_from_slice(src);
-    }
-    (w, wt[F * K..(F + 1) * K].try_into().expect("K wide"))
-}
-
-#[inline(always)]
-fn skip_pre_f<T: Real, const K: usize, const F: usize>(w: &[[T; K]; F], b: &[T; K], xv: &[T]) -> [T; K] {
-    let mut h = *b;
-    for (wc, &xc) in w.iter().zip(xv) {
-        for (hj, &wj) in h.iter_mut().zip(wc) {
-            *hj = *hj + wj * xc;
-        }
-    }
-    h
-}
-
-/// [`skip_bwd_rows`] (without `dx`) for a compile-time channel count `F`: the weight gradient is
-/// summed in registers over the chunk's voxels and added to `dwt` once, which is zero on entry,
-/// so the sums are those of [`skip_bwd_rows`] in the same order, to the bit.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn skip_bwd_rows_f<T: Real, const K: usize, const F: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    go: &[T],
-    dg: &mut [T],
-    dwt: &mut [T],
-    p: usize,
-    slope: T,
-) {
-    let (w, b) = skip_weights::<T, K, F>(wt);
-    let mut aw = [[T::zero(); K]; F];
-    let mut ab = [T::zero(); K];
-    for (((dgr, gr), xr), gor) in
-        dg.chunks_exact_mut(K).zip(g.chunks_exact(K)).zip(x.chunks_exact(p * F)).zip(go.chunks_exact(p))
-    {
-        let mut adg: [T; K] = (&*dgr).try_into().expect("K wide");
-        for (xv, &gv) in xr.chunks_exact(F).zip(gor) {
-            let h = skip_pre_f(&w, &b, xv);
-            let mut dh = [T::zero(); K];
-            for j in 0..K {
-                let pos = h[j] > T::zero();
-                let a = if pos { h[j] } else { slope * h[j] };
-                let da = if pos { T::one() } else { slope };
-                adg[j] = adg[j] + gv * a;
-                dh[j] = gv * gr[j] * da;
-            }
-            for (awc, &xc) in aw.iter_mut().zip(xv) {
-                for (a, &dhj) in awc.iter_mut().zip(&dh) {
-                    *a = *a + dhj * xc;
-                }
-            }
-            for (a, &dhj) in ab.iter_mut().zip(&dh) {
-                *a = *a + dhj;
-            }
-        }
-        dgr.copy_from_slice(&adg);
-    }
-    for (dst, awc) in dwt.chunks_exact_mut(K).zip(aw.iter().chain(std::iter::once(&ab))) {
-        for (d, &a) in dst.iter_mut().zip(awc) {
-            *d = *d + a;
-        }
-    }
-}
-
-// The kernels above compiled for AVX-512 (a row of 16 f32 features is one register, and the
-// skip's weights and their gradient sums fit in the 32 registers) or AVX2 + FMA, chosen at run
-// time. They are `target_feature` functions that the kernel is inlined into: a closure handed to
-// such a function is compiled without the features and ran as SSE.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-fn skip_fwd_avx512<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
-    skip_fwd_rows_f::<T, K, CHANNELS>(x, wt, g, o, p, slope)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-fn skip_fwd_avx2<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
-    skip_fwd_rows_f::<T, K, CHANNELS>(x, wt, g, o, p, slope)
-}
-
-fn skip_fwd_f<T: Real, const K: usize>(x: &[T], wt: &[T], g: &[T], o: &mut [T], p: usize, slope: T) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx512() {
-            if K == 16 && T::DTYPE == candle_core::DType::F32 {
-                let slope = slope.to_f32().expect("f32");
-                // SAFETY: T is f32 (checked), so the slices are f32 slices of the same length;
-                // the CPU has AVX-512F (checked).
-                unsafe { skip16::fwd(as_f32(x), as_f32(wt), as_f32(g), as_f32_mut(o), p, slope) };
-                return;
-            }
-            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
-            return unsafe { skip_fwd_avx512::<T, K>(x, wt, g, o, p, slope) };
-        }
-        if has_avx2() {
-            // SAFETY: the CPU has AVX2 and FMA (checked).
-            return unsafe { skip_fwd_avx2::<T, K>(x, wt, g, o, p, slope) };
-        }
-    }
-    skip_fwd_rows_f::<T, K, CHANNELS>(x, wt, g, o, p, slope)
+/// Whether the chunk can take [`skip16`]: f32, 16 features over the voxel grid's channels, and
+/// a CPU with AVX-512F.
+fn use_skip16<T: Real>(d: &SkipDims) -> bool {
+    cfg!(target_arch = "x86_64") && T::DTYPE == candle_core::DType::F32 && d.k == 16 && d.f == CHANNELS && has_avx512()
 }
 
 /// `x` as f32; only for `T::DTYPE == F32`.
@@ -846,7 +719,7 @@ unsafe fn as_f32_mut<T: Real>(x: &mut [T]) -> &mut [f32] {
 
 /// The shipped voxel skip (16 features over the 10 voxel channels, f32) in AVX-512 intrinsics:
 /// one register is one voxel's 16 features. The compiler's own vectorisation of
-/// [`skip_fwd_rows_f`] / [`skip_bwd_rows_f`] used 4-wide registers and spilled. Every lane does
+/// [`skip_fwd_rows`] / [`skip_bwd_rows`] used 4-wide registers at best. Every lane does
 /// the scalar kernels' operations in their order (a multiply, then an add: no FMA), and the sum
 /// over the 16 features is [`sum8`]'s order, so the bits are the scalar kernels' bits (checked by
 /// `fused::tests::skip16_matches_the_scalar_kernels`).
@@ -951,71 +824,6 @@ mod skip16 {
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-fn skip_bwd_avx512<T: Real, const K: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    go: &[T],
-    dg: &mut [T],
-    dwt: &mut [T],
-    p: usize,
-    slope: T,
-) {
-    skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-#[allow(clippy::too_many_arguments)]
-fn skip_bwd_avx2<T: Real, const K: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    go: &[T],
-    dg: &mut [T],
-    dwt: &mut [T],
-    p: usize,
-    slope: T,
-) {
-    skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn skip_bwd_f<T: Real, const K: usize>(
-    x: &[T],
-    wt: &[T],
-    g: &[T],
-    go: &[T],
-    dg: &mut [T],
-    dwt: &mut [T],
-    p: usize,
-    slope: T,
-) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if has_avx512() {
-            if K == 16 && T::DTYPE == candle_core::DType::F32 {
-                let slope = slope.to_f32().expect("f32");
-                // SAFETY: as in `skip_fwd_f`.
-                unsafe {
-                    skip16::bwd(as_f32(x), as_f32(wt), as_f32(g), as_f32(go), as_f32_mut(dg), as_f32_mut(dwt), p, slope)
-                };
-                return;
-            }
-            // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
-            return unsafe { skip_bwd_avx512::<T, K>(x, wt, g, go, dg, dwt, p, slope) };
-        }
-        if has_avx2() {
-            // SAFETY: the CPU has AVX2 and FMA (checked).
-            return unsafe { skip_bwd_avx2::<T, K>(x, wt, g, go, dg, dwt, p, slope) };
-        }
-    }
-    skip_bwd_rows_f::<T, K, CHANNELS>(x, wt, g, go, dg, dwt, p, slope)
-}
-
 fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
@@ -1060,12 +868,15 @@ fn skip_fwd<T: Real>(x: &[T], wb: &[T], g: &[T], d: &SkipDims, slope: T) -> Vec<
     let SkipDims { p, f, k } = *d;
     let wt = skip_transpose(wb, d);
     let mut out = vec![T::zero(); x.len() / f];
+    let fast = use_skip16::<T>(d);
     let chunk = |(o, (xc, gc)): (&mut [T], (&[T], &[T]))| {
-        if f == CHANNELS {
-            by_width!(k, skip_fwd_f, T, xc, &wt, gc, o, p, slope)
-        } else {
-            best(|| by_width!(k, skip_fwd_rows, T, xc, &wt, gc, o, d, slope))
+        #[cfg(target_arch = "x86_64")]
+        if fast {
+            // SAFETY: T is f32 and the CPU has AVX-512F (`use_skip16`).
+            unsafe { skip16::fwd(as_f32(xc), as_f32(&wt), as_f32(gc), as_f32_mut(o), p, slope.to_f32().expect("f32")) };
+            return;
         }
+        best(|| by_width!(k, skip_fwd_rows, T, xc, &wt, gc, o, d, slope))
     };
     let (co, cx, cg) = (SKIP_ROWS * p, SKIP_ROWS * p * f, SKIP_ROWS * k);
     if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
@@ -1092,18 +903,32 @@ fn skip_bwd<T: Real>(
     let mut dx = if with_dx { vec![T::zero(); x.len()] } else { Vec::new() };
     let mut dg = vec![T::zero(); g.len()];
     let (co, cx, cg) = (SKIP_ROWS * p, SKIP_ROWS * p * f, SKIP_ROWS * k);
+    let fast = use_skip16::<T>(d);
     // one chunk of SKIP_ROWS tokens: its dx and dg rows, and its partial dwt
     let chunk = |(i, (dxc, dgc)): (usize, (Option<&mut [T]>, &mut [T]))| -> Vec<T> {
         let mut dwt = vec![T::zero(); (f + 1) * k];
         let rows = dgc.len() / k;
         let (xc, gc) = (&x[i * cx..i * cx + rows * p * f], &g[i * cg..i * cg + rows * k]);
         let goc = &go[i * co..i * co + rows * p];
-        match dxc {
-            None if f == CHANNELS => {
-                by_width!(k, skip_bwd_f, T, xc, &wt, gc, goc, dgc, &mut dwt, p, slope)
-            }
-            dxc => best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope)),
+        #[cfg(target_arch = "x86_64")]
+        if fast && dxc.is_none() {
+            let slope = slope.to_f32().expect("f32");
+            // SAFETY: T is f32 and the CPU has AVX-512F (`use_skip16`).
+            unsafe {
+                skip16::bwd(
+                    as_f32(xc),
+                    as_f32(&wt),
+                    as_f32(gc),
+                    as_f32(goc),
+                    as_f32_mut(dgc),
+                    as_f32_mut(&mut dwt),
+                    p,
+                    slope,
+                )
+            };
+            return dwt;
         }
+        best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope));
         dwt
     };
     let par = x.len() >= PAR_MIN && rayon::current_num_threads() > 1;
@@ -1252,22 +1077,22 @@ mod tests {
         skip_bwd_rows::<f32, 16>(&x, &wt, &g, &go, None, &mut want_dg, &mut want_dw, &d, slope);
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert!(want_o.iter().any(|&v| v < 0.0) && want_o.iter().any(|&v| v > 0.0));
-        // the dispatching kernels (AVX-512 intrinsics where the CPU has it)
-        let mut o = vec![0f32; rows * p];
-        skip_fwd_f::<f32, 16>(&x, &wt, &g, &mut o, p, slope);
-        assert_eq!(bits(&o), bits(&want_o));
-        let (mut dg, mut dw) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k]);
-        skip_bwd_f::<f32, 16>(&x, &wt, &g, &go, &mut dg, &mut dw, p, slope);
-        assert_eq!(bits(&dg), bits(&want_dg));
-        assert_eq!(bits(&dw), bits(&want_dw));
-        // the compile-time-channel kernels without intrinsics
-        let mut o = vec![0f32; rows * p];
-        skip_fwd_rows_f::<f32, 16, CHANNELS>(&x, &wt, &g, &mut o, p, slope);
-        assert_eq!(bits(&o), bits(&want_o));
-        let (mut dg, mut dw) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k]);
-        skip_bwd_rows_f::<f32, 16, CHANNELS>(&x, &wt, &g, &go, &mut dg, &mut dw, p, slope);
-        assert_eq!(bits(&dg), bits(&want_dg));
-        assert_eq!(bits(&dw), bits(&want_dw));
+        // the AVX-512 kernels, where the CPU has them
+        if !use_skip16::<f32>(&d) {
+            eprintln!("no AVX-512F here: skip16 not checked");
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        {
+            let mut o = vec![0f32; rows * p];
+            // SAFETY: the CPU has AVX-512F (checked).
+            unsafe { skip16::fwd(&x, &wt, &g, &mut o, p, slope) };
+            assert_eq!(bits(&o), bits(&want_o));
+            let (mut dg, mut dw) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k]);
+            unsafe { skip16::bwd(&x, &wt, &g, &go, &mut dg, &mut dw, p, slope) };
+            assert_eq!(bits(&dg), bits(&want_dg));
+            assert_eq!(bits(&dw), bits(&want_dw));
+        }
     }
 
     #[test]
