@@ -109,6 +109,15 @@ pub(crate) fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout
     Ok(&s.as_slice::<T>()?[a..b])
 }
 
+/// The CPU storage behind a `storage_and_layout` guard, to read a tensor in place (its slice
+/// then by [`slice`]); `op` names the caller in the error for any other device.
+pub(crate) fn cpu<'a>(s: &'a candle_core::Storage, op: &str) -> Result<&'a CpuStorage> {
+    match s {
+        candle_core::Storage::Cpu(c) => Ok(c),
+        _ => candle_core::bail!("{op}: not a CPU tensor"),
+    }
+}
+
 /// Rows per parallel task.
 const ROWS_PER_TASK: usize = 64;
 
@@ -386,10 +395,8 @@ impl CustomOp3 for LayerNormOp {
         let (shape, d, dev) = (x.shape().clone(), w.dim(0)?, x.device().clone());
         // x and the gradient read in place
         let (x, grad) = (x.contiguous()?, grad.contiguous()?);
-        let ((xs, xl), (gs, gl)) = (x.storage_and_layout(), grad.storage_and_layout());
-        let (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) = (&*xs, &*gs) else {
-            candle_core::bail!("layer norm bwd: not a CPU tensor");
-        };
+        let ((xg, xl), (gg, gl)) = (x.storage_and_layout(), grad.storage_and_layout());
+        let (xs, gs) = (cpu(&xg, "layer norm bwd")?, cpu(&gg, "layer norm bwd")?);
         let (dx, dw, db) = match x.dtype() {
             DType::F32 => {
                 let (a, b, c) = ln_bwd::<f32>(slice(xs, xl)?, &to_vec(w)?, slice(gs, gl)?, self.eps);
@@ -566,10 +573,8 @@ impl CustomOp1 for Geglu {
         let (shape, dev) = (arg.shape().clone(), arg.device().clone());
         // both read in place (copies of them were ~2% of a step)
         let (arg, grad) = (arg.contiguous()?, grad.contiguous()?);
-        let ((xs, xl), (gs, gl)) = (arg.storage_and_layout(), grad.storage_and_layout());
-        let (candle_core::Storage::Cpu(xs), candle_core::Storage::Cpu(gs)) = (&*xs, &*gs) else {
-            candle_core::bail!("geglu bwd: not a CPU tensor");
-        };
+        let ((xg, xl), (gg, gl)) = (arg.storage_and_layout(), grad.storage_and_layout());
+        let (xs, gs) = (cpu(&xg, "geglu bwd")?, cpu(&gg, "geglu bwd")?);
         let dx = match arg.dtype() {
             DType::F32 => Tensor::from_vec(geglu_bwd::<f32>(slice(xs, xl)?, slice(gs, gl)?, h), shape, &dev)?,
             DType::F64 => Tensor::from_vec(geglu_bwd::<f64>(slice(xs, xl)?, slice(gs, gl)?, h), shape, &dev)?,
@@ -1014,10 +1019,8 @@ impl CustomOp3 for VoxelSkip {
             ($t:ty, $slope:expr) => {{
                 // the voxels are read in place (a copy of them was 2% of a step at 64^3)
                 let x = x.contiguous()?;
-                let (xs, xl) = x.storage_and_layout();
-                let candle_core::Storage::Cpu(xs) = &*xs else {
-                    candle_core::bail!("voxel skip bwd: not a CPU tensor");
-                };
+                let (xg, xl) = x.storage_and_layout();
+                let xs = cpu(&xg, "voxel skip bwd")?;
                 let (dx, dwb, dg) =
                     skip_bwd::<$t>(slice(xs, xl)?, &to_vec(wb)?, &to_vec(g)?, &to_vec(&grad)?, &d, $slope, with_dx);
                 (
