@@ -39,6 +39,7 @@ fn samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> {
                 ignore_collisions: false,
             },
             memory: false,
+            fine: None,
         })
         .collect()
 }

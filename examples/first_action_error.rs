@@ -12,7 +12,7 @@ use nbagent::config::SimConfig;
 use nbagent::sim::tasks::{suite, Suite};
 use nbagent::sim::{CameraRig, Frame, Renderer};
 use nbagent::train::checkpoint;
-use nbagent::voxel::{ActionBins, GridSpec, VoxelGrid};
+use nbagent::voxel::{ActionBins, GridSpec};
 use std::path::Path;
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -25,7 +25,6 @@ fn main() {
     let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
     let sim = SimConfig::default_preset();
     let rig = CameraRig::from_config(&sim.cameras);
-    let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();
     let bins = ActionBins::new(GridSpec::rlbench(p.cfg.action_grid()).unwrap());
     for spec in suite(which) {
         let mut dv = Vec::new();
@@ -39,12 +38,14 @@ fn main() {
             let mut frame = Frame::new(sim.cameras.width, sim.cameras.height);
             renderer.render(&ep.world, &rig.front, &mut frame);
             let pts = rig.front.world_points(&frame);
-            let mut grid = VoxelGrid::new(spec_grid);
-            let vox = grid.voxelize(&pts, &frame.rgb).unwrap().to_vec();
+            let mut vox = nbagent::eval::Voxelisers::for_policy(&p.cfg).unwrap();
             let lang = enc.encode(&ep.instruction).unwrap();
             let proprio = nbagent::eval::proprio_of(&ep.world, 0);
             let slot = nbagent::eval::slot_for(&p, nbagent::config::setting::Routing::Bank, &lang.sentence, None);
-            let d = nbagent::eval::act(&p, &vox, proprio, &lang, slot).unwrap();
+            // a coarse-to-fine policy's final position, read in the workspace grid's voxels
+            let acted = nbagent::eval::act_points(&p, &mut vox, &pts, &frame.rgb, proprio, &lang, slot).unwrap();
+            let mut d = acted.last;
+            d.voxel = bins.voxel_of(acted.action.position).expect("a predicted cell lies in the workspace");
             let want = bins.discretize(&acts[0]).unwrap();
             let dist = (0..3).map(|i| (d.voxel[i] as i64 - want.voxel[i] as i64).abs()).max().unwrap();
             dv.push(dist);

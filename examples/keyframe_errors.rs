@@ -4,7 +4,9 @@
 //! augmentation; the prediction is compared with the pair's target as training sees it. The last
 //! argument 0 reads the training seeds instead.
 //! Prints, per skill and keyframe index, how often the voxel is within 0 / 1 voxels (Chebyshev),
-//! all three rotation bins within 1 bin, and both flags right.
+//! all three rotation bins within 1 bin, and both flags right, and per skill the median distance
+//! from the demonstrated position. A coarse-to-fine policy's final position is read in the
+//! voxels of its workspace action grid, so the columns compare with a one-pass policy's.
 //!
 //!     cargo run --release --example keyframe_errors -- <checkpoint dir> [kitchen|living_room] [episodes] [first seed]
 use nbagent::config::SimConfig;
@@ -12,7 +14,7 @@ use nbagent::data::record::record_expert;
 use nbagent::sim::tasks::{suite, Suite};
 use nbagent::train::checkpoint;
 use nbagent::train::data::TrainEpisode;
-use nbagent::voxel::{ActionBins, GridSpec, VoxelGrid};
+use nbagent::voxel::{ActionBins, GridSpec};
 use std::path::Path;
 fn main() {
     let args: Vec<String> = std::env::args().collect();
@@ -24,10 +26,11 @@ fn main() {
     let (p, _) = checkpoint::open_policy(Path::new(&dir)).unwrap();
     let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
     let sim = SimConfig::default_preset();
-    let spec_grid = GridSpec::rlbench(p.cfg.grid).unwrap();
     let bins = ActionBins::new(GridSpec::rlbench(p.cfg.action_grid()).unwrap());
-    let mut grid = VoxelGrid::new(spec_grid);
+    let mut vox = nbagent::eval::Voxelisers::for_policy(&p.cfg).unwrap();
+    let mut dists_all: Vec<f32> = Vec::new();
     for spec in suite(which) {
+        let mut dists: Vec<f32> = Vec::new();
         // per keyframe index: [count, voxel exact, voxel <= 1, rotation <= 1 bin, flags, all of (<=1, rot, flags)]
         let mut stats: Vec<[usize; 6]> = Vec::new();
         let mut all_ok_eps = 0;
@@ -44,8 +47,11 @@ fn main() {
             // the first chain: the scene before the first action, then keyframe to keyframe
             for (t, pair) in te.pairs.iter().take(rec.keyframes.len()).enumerate() {
                 let o = te.obs.iter().find(|o| o.step == pair.obs_step).unwrap();
-                let vox = grid.voxelize(&te.points(o), &o.rgb).unwrap().to_vec();
-                let d = nbagent::eval::act(&p, &vox, pair.proprio, &lang, slot).unwrap();
+                let acted =
+                    nbagent::eval::act_points(&p, &mut vox, &te.points(o), &o.rgb, pair.proprio, &lang, slot).unwrap();
+                let mut d = acted.last;
+                d.voxel = bins.voxel_of(acted.action.position).expect("a predicted cell lies in the workspace");
+                dists.push((acted.action.position - pair.action.position).length());
                 let want = bins.discretize(&pair.action).unwrap();
                 let dist = (0..3).map(|i| (d.voxel[i] as i64 - want.voxel[i] as i64).abs()).max().unwrap();
                 let rd = (0..3)
@@ -77,7 +83,16 @@ fn main() {
             }
             all_ok_eps += ep_ok as usize;
         }
-        println!("{} ({} of {} episodes right at every keyframe)", spec.name, all_ok_eps, episodes);
+        dists.sort_by(f32::total_cmp);
+        let median = dists.get(dists.len() / 2).copied().unwrap_or(f32::NAN);
+        dists_all.extend(&dists);
+        println!(
+            "{} ({} of {} episodes right at every keyframe; median position error {:.1} cm)",
+            spec.name,
+            all_ok_eps,
+            episodes,
+            100.0 * median
+        );
         for (t, s) in stats.iter().enumerate() {
             println!(
                 "  keyframe {t}: voxel exact {:2}/{n}, <=1 {:2}/{n}, rotation <=1 bin {:2}/{n}, flags {:2}/{n}, all {:2}/{n}",
@@ -89,5 +104,9 @@ fn main() {
                 n = s[0]
             );
         }
+    }
+    dists_all.sort_by(f32::total_cmp);
+    if let Some(m) = dists_all.get(dists_all.len() / 2) {
+        println!("all skills: median position error {:.1} cm over {} keyframes", 100.0 * m, dists_all.len());
     }
 }

@@ -76,6 +76,18 @@ pub struct ModelConfig {
     /// trained with.
     #[serde(default)]
     pub trans_sigma: f64,
+    /// Coarse-to-fine (C2F-ARM's idea, RVT-2's two stages; 0 = off, PerAct's one pass): the side,
+    /// in metres, of a second grid of `grid^3` voxels centred on the first pass's translation.
+    /// The same network, with a learned level vector added to its input sequence, reads that
+    /// crop and names the final translation on its own action grid, and the final rotation,
+    /// gripper and collision come from it. Training runs both passes on every sample and sums
+    /// their losses; the crop of a training sample is centred on the demonstrated target moved
+    /// by up to `c2f_extent / 4` along each axis (uniform), the first pass's error the second
+    /// must correct. The crop's xyz channels are relative to its centre, so the second pass
+    /// places the target by what is around it. Absent means 0, what checkpoints written before
+    /// the option existed were trained with.
+    #[serde(default)]
+    pub c2f_extent: f64,
 }
 
 fn default_trans_up() -> usize {
@@ -105,6 +117,15 @@ impl ModelConfig {
     /// Cells a side of the translation output (`grid * trans_up`): the grid actions are named on.
     pub fn action_grid(&self) -> usize {
         self.grid * self.trans_up
+    }
+
+    /// Passes of the policy: 2 with coarse-to-fine, else 1.
+    pub fn levels(&self) -> usize {
+        if self.c2f_extent > 0.0 {
+            2
+        } else {
+            1
+        }
     }
 
     pub fn tokens(&self) -> usize {
@@ -141,6 +162,9 @@ impl ModelConfig {
         if !(0.0..=4.0).contains(&self.trans_sigma) {
             return Err(src.invalid("trans_sigma", self.trans_sigma, "0 (one-hot) to 4 cells"));
         }
+        if self.c2f_extent != 0.0 && !(0.05..=1.0).contains(&self.c2f_extent) {
+            return Err(src.invalid("c2f_extent", self.c2f_extent, "0 (one pass) or a crop side of 0.05 to 1.0 m"));
+        }
         let widths = crate::model::fused::SKIP_WIDTHS;
         if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
             return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));
@@ -176,6 +200,12 @@ mod tests {
         assert_eq!(sigma("1.5").unwrap().trans_sigma, 1.5);
         let err = sigma("9.0").unwrap_err().to_string();
         assert!(err.contains("trans_sigma") && err.contains('9'), "{err}");
+        // coarse-to-fine: absent is one pass, a crop side out of range names the key
+        assert_eq!(ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap().levels(), 1);
+        let c2f = |v: &str| ModelConfig::from_toml(&format!("{cpu}\nc2f_extent = {v}\n"), Path::new("m.toml"));
+        assert_eq!(c2f("0.32").unwrap().levels(), 2);
+        let err = c2f("0.01").unwrap_err().to_string();
+        assert!(err.contains("c2f_extent") && err.contains("0.01"), "{err}");
     }
 
     /// A model config (or a checkpoint's recorded one) written before `fourier_positions` existed

@@ -47,13 +47,74 @@ pub struct SkillEval {
     pub episodes: Vec<EpisodeOutcome>,
 }
 
-/// Greedy action of one observation.
+/// Greedy action of one observation (the first pass of a coarse-to-fine policy).
 pub fn act(
     policy: &Policy,
     voxels: &[f32],
     proprio: [f32; 4],
     lang: &crate::lang::Encoded,
     slot: Option<usize>,
+) -> Result<DiscreteAction> {
+    act_level(policy, voxels, proprio, lang, slot, 0)
+}
+
+/// The voxelisers a policy's passes read: the workspace grid and, with coarse-to-fine, the crop.
+pub struct Voxelisers {
+    pub coarse: VoxelGrid,
+    fine: Option<VoxelGrid>,
+}
+
+impl Voxelisers {
+    pub fn for_policy(cfg: &crate::config::ModelConfig) -> Result<Voxelisers> {
+        let spec = GridSpec::rlbench(cfg.grid)?;
+        Ok(Voxelisers { coarse: VoxelGrid::new(spec), fine: (cfg.levels() > 1).then(|| VoxelGrid::new(spec)) })
+    }
+}
+
+/// What the policy does with one observation.
+#[derive(Debug, Clone, Copy)]
+pub struct Acted {
+    /// The keyframe action to execute.
+    pub action: crate::sim::KeyframeAction,
+    /// The last pass's discrete output (on the crop's action grid with coarse-to-fine).
+    pub last: DiscreteAction,
+    /// Coarse-to-fine: the first pass's translation cell (workspace action grid) and the crop.
+    pub coarse: Option<([usize; 3], GridSpec)>,
+}
+
+/// The greedy keyframe action for a world-frame point cloud: voxelise, predict, and with
+/// coarse-to-fine crop around the first pass's translation cell and predict again; the
+/// translation is the last pass's cell centre, the rotation and flags the last pass's.
+pub fn act_points(
+    policy: &Policy,
+    vox: &mut Voxelisers,
+    points: &[[f32; 3]],
+    rgb: &[u8],
+    proprio: [f32; 4],
+    lang: &crate::lang::Encoded,
+    slot: Option<usize>,
+) -> Result<Acted> {
+    let cfg = &policy.cfg;
+    let bins = ActionBins::new(GridSpec::rlbench(cfg.action_grid())?);
+    let d = act_level(policy, vox.coarse.voxelize(points, rgb)?, proprio, lang, slot, 0)?;
+    let Some(fine) = vox.fine.as_mut() else {
+        return Ok(Acted { action: bins.continuous(&d), last: d, coarse: None });
+    };
+    let c = bins.voxel_centre(d.voxel);
+    let crop = GridSpec::around([c[0], c[1], c[2]], cfg.c2f_extent as f32, cfg.grid)?;
+    let d1 = act_level(policy, fine.voxelize_crop(crop, points, rgb)?, proprio, lang, slot, 1)?;
+    let fine_bins = ActionBins::new(GridSpec::new(crop.bounds, cfg.action_grid())?);
+    Ok(Acted { action: fine_bins.continuous(&d1), last: d1, coarse: Some((d.voxel, crop)) })
+}
+
+/// Greedy action of pass `level` on its grid.
+pub fn act_level(
+    policy: &Policy,
+    voxels: &[f32],
+    proprio: [f32; 4],
+    lang: &crate::lang::Encoded,
+    slot: Option<usize>,
+    level: usize,
 ) -> Result<DiscreteAction> {
     let cfg = &policy.cfg;
     let dev = Device::Cpu;
@@ -62,7 +123,7 @@ pub fn act(
     let p = Tensor::from_slice(&proprio, (1, 4), &dev)?;
     let l = Tensor::from_slice(&lang.tokens, (1, cfg.lang_len, crate::lang::DIM), &dev)?;
     let codes = slot.map(|h| Codes::new(&[h], &dev)).transpose()?;
-    let out = policy.model.forward(&v, &p, &l, codes.as_ref())?;
+    let out = policy.model.forward_level(&v, &p, &l, codes.as_ref(), None, level)?;
     let flat = out.translation.argmax(D::Minus1)?.squeeze(0)?.to_scalar::<u32>()? as usize;
     let rot: Vec<u32> = out.rotation.argmax(D::Minus1)?.squeeze(0)?.to_vec1()?;
     let grip = out.gripper.argmax(D::Minus1)?.squeeze(0)?.to_scalar::<u32>()?;
@@ -116,9 +177,7 @@ pub fn rollout(
     let rig = CameraRig::from_config(&sim.cameras);
     let mut renderer = Renderer::new();
     let mut frame = Frame::new(sim.cameras.width, sim.cameras.height);
-    let spec_grid = GridSpec::rlbench(policy.cfg.grid)?;
-    let mut grid = VoxelGrid::new(spec_grid);
-    let bins = ActionBins::new(GridSpec::rlbench(policy.cfg.action_grid())?);
+    let mut vox = Voxelisers::for_policy(&policy.cfg)?;
     let mut frames = frames;
     let mut outcome = EpisodeOutcome {
         seed,
@@ -135,9 +194,7 @@ pub fn rollout(
             f.push(frame.rgb.clone());
         }
         let points = rig.front.world_points(&frame);
-        let voxels = grid.voxelize(&points, &frame.rgb)?.to_vec();
-        let d = act(policy, &voxels, proprio_of(&ep.world, t), &lang, slot)?;
-        let action = bins.continuous(&d);
+        let action = act_points(policy, &mut vox, &points, &frame.rgb, proprio_of(&ep.world, t), &lang, slot)?.action;
         outcome.actions = t + 1;
         match ep.step_action(&action) {
             Ok(true) => {
@@ -181,4 +238,80 @@ pub fn evaluate_skill(
     let episodes: Vec<EpisodeOutcome> = outs.into_iter().collect::<Result<_>>()?;
     let ok = episodes.iter().filter(|o| o.success).count();
     Ok(SkillEval { skill: skill.to_string(), success: 100.0 * ok as f64 / episodes.len().max(1) as f64, episodes })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::ModelConfig;
+    use crate::train::data::{to_batch, Batcher, SkillData, TrainEpisode};
+
+    /// Coarse-to-fine on recorded data: a training sample's crop lies within `extent / 4` of its
+    /// target along each axis, holds the target's cell on its own action grid and the observed
+    /// points around it (xyz relative to its centre), batches into a second grid; at inference the
+    /// crop is centred on the first pass's cell and the action lies inside it.
+    #[test]
+    fn c2f_crops_hold_their_targets_and_the_second_pass_acts_inside_its_crop() {
+        let sim = SimConfig::default_preset();
+        let spec = crate::sim::tasks::lookup("pick_up_cup").unwrap();
+        let (ep, _) = crate::data::record::record_expert(spec, &sim, 3, 1, false).unwrap();
+        let te = TrainEpisode::from_episode(&ep, std::path::Path::new("mem")).unwrap();
+        let data = SkillData { skill: "pick_up_cup".into(), episodes: vec![te] };
+        let cfg = ModelConfig { c2f_extent: 0.32, ..ModelConfig::tiny() };
+        let enc = crate::lang::tests::encoder();
+        let mut batcher = Batcher::new(cfg.grid, cfg.action_grid()).unwrap().with_crops(cfg.c2f_extent);
+        let mut rng = crate::util::rng_for(5, "c2f-test");
+        let n = cfg.grid;
+        let nn = n * n * n;
+        let mut samples = Vec::new();
+        for _ in 0..6 {
+            let s = batcher.sample(&mut rng, &data, 0, None, enc).unwrap();
+            let f = s.fine.as_ref().expect("a crop per sample");
+            let res = f.crop.resolution();
+            assert!((res - 0.02).abs() < 1e-6, "16 voxels over 0.32 m");
+            let fine_bins = ActionBins::new(f.crop);
+            let want = ActionBins::new(batcher.action).continuous(&s.target).position;
+            let got = fine_bins.continuous(&f.target).position;
+            let centre: Vec<f32> = (0..3).map(|i| f.crop.bounds[i] + 0.16).collect();
+            for i in 0..3 {
+                // the coarse target is a 6.25 cm cell's centre, the fine one a 2 cm cell's
+                assert!((got[i] - want[i]).abs() <= 0.0625 / 2.0 + 0.01 + 1e-4, "axis {i}: {got:?} vs {want:?}");
+                assert!((got[i] - centre[i]).abs() <= 0.08 + 0.01 + 1e-4, "axis {i}: target beyond the jitter");
+            }
+            let occupied = (0..nn).filter(|&v| f.voxels[9 * nn + v] == 1.0).count();
+            assert!(occupied > 0, "the crop around a target sees the scene");
+            for v in (0..nn).filter(|&v| f.voxels[9 * nn + v] == 1.0) {
+                for c in 0..3 {
+                    assert!(f.voxels[c * nn + v].abs() <= 0.16 + 1e-5, "xyz relative to the crop's centre");
+                }
+            }
+            samples.push(s);
+        }
+        let batch = to_batch(samples, n, cfg.action_grid(), cfg.lang_len, &Device::Cpu).unwrap();
+        let (fv, ft) = batch.fine.as_ref().expect("a batch of crops");
+        assert_eq!(fv.dims(), &[6, CHANNELS, n, n, n]);
+        assert_eq!(ft.voxel.dims(), &[6]);
+
+        // acting: the crop is centred on the first pass's cell, the action inside the crop
+        let policy = Policy::new(&cfg, false, 2).unwrap();
+        let mut vox = Voxelisers::for_policy(&cfg).unwrap();
+        let o = &data.episodes[0].obs[0];
+        let pts = data.episodes[0].points(o);
+        let lang = enc.encode(&data.episodes[0].instruction).unwrap();
+        let acted = act_points(&policy, &mut vox, &pts, &o.rgb, [1.0, 0.04, 0.04, 0.0], &lang, None).unwrap();
+        let (cell, crop) = acted.coarse.expect("two passes");
+        let c = ActionBins::new(GridSpec::rlbench(cfg.action_grid()).unwrap()).voxel_centre(cell);
+        for i in 0..3 {
+            assert!((crop.bounds[i] + 0.16 - c[i]).abs() < 1e-5, "the crop is centred on the first pass's cell");
+            let x = acted.action.position[i];
+            assert!(x > crop.bounds[i] && x < crop.bounds[3 + i], "the action lies in the crop");
+        }
+        assert_eq!(act(&policy, vox.coarse.grid(), [1.0, 0.04, 0.04, 0.0], &lang, None).unwrap().voxel, cell);
+        // a one-pass policy acts with its first pass alone
+        let one = Policy::new(&ModelConfig::tiny(), false, 2).unwrap();
+        let mut vox1 = Voxelisers::for_policy(&one.cfg).unwrap();
+        let a1 = act_points(&one, &mut vox1, &pts, &o.rgb, [1.0, 0.04, 0.04, 0.0], &lang, None).unwrap();
+        assert!(a1.coarse.is_none());
+        assert_eq!(a1.last, act(&one, vox1.coarse.grid(), [1.0, 0.04, 0.04, 0.0], &lang, None).unwrap());
+    }
 }

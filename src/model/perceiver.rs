@@ -281,6 +281,8 @@ pub struct PerceiverIO {
     pooled_norm: LayerNorm,
     pooled_hidden: Linear,
     pooled_out: Linear,
+    /// Coarse-to-fine: the learned vector added to every input position on the second pass.
+    level: Option<Tensor>,
 }
 
 impl PerceiverIO {
@@ -356,6 +358,7 @@ impl PerceiverIO {
             pooled_norm: LayerNorm::new(pooled_dim, vb.pp("pooled.norm"))?,
             pooled_hidden: linear(pooled_dim, 64, vb.pp("pooled.hidden"))?,
             pooled_out: linear(64, 3 * ROTATION_BINS + 4, vb.pp("pooled.out"))?,
+            level: if cfg.levels() > 1 { Some(vb.get_with_hints(td, "c2f.level", init)?) } else { None },
         })
     }
 
@@ -386,7 +389,24 @@ impl PerceiverIO {
         codes: Option<&Codes>,
         at: Option<&Tensor>,
     ) -> Result<QOutput> {
+        self.forward_level(voxels, proprio, lang, codes, at, 0)
+    }
+
+    /// [`Self::forward_at`] on pass `level` of coarse-to-fine: 0 reads the workspace grid, 1 a
+    /// crop (`ModelConfig::c2f_extent`), with the level vector added to the input sequence.
+    pub fn forward_level(
+        &self,
+        voxels: &Tensor,
+        proprio: &Tensor,
+        lang: &Tensor,
+        codes: Option<&Codes>,
+        at: Option<&Tensor>,
+        level: usize,
+    ) -> Result<QOutput> {
         let c = &self.cfg;
+        if level >= c.levels() {
+            candle_core::bail!("pass {level} of a model with {} pass(es)", c.levels());
+        }
         let (n, p) = (c.grid, c.patch);
         let f = CHANNELS;
         let (b, ch, nx, ny, nz) = voxels.dims5()?;
@@ -405,7 +425,11 @@ impl PerceiverIO {
         let (_, sl, sd) = seq.dims3()?;
         // the positions as a bias over the flattened sequence: its gradient is one column sum
         let pos = (&self.pos + &self.pos_fixed)?.reshape(sl * sd)?;
-        let seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
+        let mut seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
+        if level == 1 {
+            let l = self.level.as_ref().expect("a two-pass model has its level vector");
+            seq = seq.broadcast_add(l)?;
+        }
         // latents
         let (mut x, codes) = match (&self.latents, codes) {
             (Latents::Shared(l), _) => {
@@ -890,6 +914,54 @@ mod tests {
         };
         let checked = check_grads(&map, &|| loss_of(&m), &keep, 3, true);
         assert!(checked >= 20, "{checked} entries checked");
+    }
+
+    /// Coarse-to-fine: a one-pass model has no level vector and refuses a second pass; a two-pass
+    /// model's first pass is the one-pass model's (same weights, same bits), its second differs
+    /// by the level vector alone, and that vector's gradient is right (f64, central differences).
+    #[test]
+    fn c2f_second_pass_adds_the_level_vector_and_its_gradient_is_right() {
+        let dev = Device::Cpu;
+        let one = ModelConfig::tiny();
+        let two = ModelConfig { c2f_extent: 0.32, ..ModelConfig::tiny() };
+        let (map1, map2) = (VarMap::new(), VarMap::new());
+        let m1 = PerceiverIO::new(&one, false, crate::model::init::seeded_builder(&map1, 3, DType::F64, &dev)).unwrap();
+        let m2 = PerceiverIO::new(&two, false, crate::model::init::seeded_builder(&map2, 3, DType::F64, &dev)).unwrap();
+        assert!(!map1.data().lock().unwrap().contains_key("c2f.level"));
+        assert_eq!(map2.data().lock().unwrap().len(), map1.data().lock().unwrap().len() + 1);
+        let (v, p, l, t) = batch(&two, 2, &dev);
+        let (v, p, l) =
+            (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        assert!(m1.forward_level(&v, &p, &l, None, None, 1).is_err(), "a one-pass model ran a second pass");
+        assert!(m2.forward_level(&v, &p, &l, None, None, 2).is_err());
+        let tr = |m: &PerceiverIO, level: usize| -> Vec<f64> {
+            m.forward_level(&v, &p, &l, None, None, level)
+                .unwrap()
+                .translation
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        // the same seeded weights for every shared name: copy m1's into m2 to compare passes
+        for (k, var) in map2.data().lock().unwrap().iter() {
+            if let Some(src) = map1.data().lock().unwrap().get(k) {
+                var.set(src.as_tensor()).unwrap();
+            }
+        }
+        assert_eq!(tr(&m1, 0), tr(&m2, 0), "the first pass is the one-pass model");
+        let second = tr(&m2, 1);
+        assert!(second.iter().zip(tr(&m2, 0)).any(|(a, b)| (a - b).abs() > 1e-9), "the level vector did nothing");
+        let level = map2.data().lock().unwrap()["c2f.level"].clone();
+        level.set(&level.as_tensor().zeros_like().unwrap()).unwrap();
+        assert_eq!(tr(&m2, 1), tr(&m2, 0), "with a zero level vector the passes are the same function");
+        level.set(&Tensor::randn(0.0, 0.5, one.token_dim, &dev).unwrap().to_dtype(DType::F64).unwrap()).unwrap();
+        let loss_of = |m: &PerceiverIO| {
+            let parts = q_loss_parts(&m.forward_level(&v, &p, &l, None, Some(&t.voxel), 1).unwrap(), &t).unwrap();
+            (&parts[0] + &parts[1]).unwrap()
+        };
+        let checked = check_grads(&map2, &|| loss_of(&m2), &|n| n == "c2f.level", 16, false);
+        assert_eq!(checked, one.token_dim);
     }
 
     #[test]

@@ -159,6 +159,17 @@ pub struct Sample {
     pub target: crate::voxel::DiscreteAction,
     /// Drawn from the replay memory (an old skill).
     pub memory: bool,
+    /// Coarse-to-fine: the second pass's crop and its target on the crop's action grid.
+    pub fine: Option<FineSample>,
+}
+
+/// The second pass of one sample (`ModelConfig::c2f_extent`).
+#[derive(Debug, Clone)]
+pub struct FineSample {
+    /// The crop (`[10, n, n, n]`, xyz relative to its centre) and where it lies.
+    pub voxels: Vec<f32>,
+    pub crop: GridSpec,
+    pub target: crate::voxel::DiscreteAction,
 }
 
 /// A batch as the model takes it.
@@ -167,6 +178,8 @@ pub struct Batch {
     pub proprio: Tensor,
     pub lang: Tensor,
     pub targets: QTargets,
+    /// Coarse-to-fine: the crops and the targets on their action grids.
+    pub fine: Option<(Tensor, QTargets)>,
     pub samples: Vec<Sample>,
 }
 
@@ -176,13 +189,22 @@ pub struct Batcher {
     /// The grid the translation targets are named on (`ModelConfig::action_grid`).
     pub action: GridSpec,
     grid: VoxelGrid,
+    /// Coarse-to-fine: the crop side (m) and the crops' voxeliser.
+    crop: Option<(f32, VoxelGrid)>,
 }
 
 impl Batcher {
     /// Voxelises on `grid`^3 and names targets on `action_grid`^3 (the same workspace).
     pub fn new(grid: usize, action_grid: usize) -> Result<Batcher> {
         let spec = GridSpec::rlbench(grid)?;
-        Ok(Batcher { spec, action: GridSpec::rlbench(action_grid)?, grid: VoxelGrid::new(spec) })
+        Ok(Batcher { spec, action: GridSpec::rlbench(action_grid)?, grid: VoxelGrid::new(spec), crop: None })
+    }
+
+    /// Also make coarse-to-fine crops of side `extent` (m; 0 = none): each sample's is centred
+    /// on its (augmented) target moved by up to `extent / 4` along each axis, uniform.
+    pub fn with_crops(mut self, extent: f64) -> Batcher {
+        self.crop = (extent > 0.0).then(|| (extent as f32, VoxelGrid::new(self.spec)));
+        self
     }
 
     /// One sample of `data[skill]`, augmented when asked (a target outside the grid after all
@@ -208,8 +230,22 @@ impl Batcher {
             bail!("{}: a keyframe target at {:?} lies outside the workspace grid", ep.file.display(), action.position);
         };
         let voxels = self.grid.voxelize(&points, &o.rgb)?.to_vec();
+        let fine = match &mut self.crop {
+            None => None,
+            Some((side, grid)) => {
+                let j = *side / 4.0;
+                let centre = [0, 1, 2].map(|i| action.position[i] + rng.random_range(-j..j));
+                let crop = GridSpec::around(centre, *side, self.spec.size)?;
+                let bins = ActionBins::new(GridSpec::new(crop.bounds, self.action.size)?);
+                let Some(target) = bins.discretize(&action) else {
+                    bail!("{}: a keyframe target outside its own crop", ep.file.display());
+                };
+                let voxels = grid.voxelize_crop(crop, &points, &o.rgb)?.to_vec();
+                Some(FineSample { voxels, crop, target })
+            }
+        };
         let lang = enc.encode(&ep.instruction)?;
-        Ok(Sample { skill, voxels, proprio: pair.proprio, lang, target, memory: false })
+        Ok(Sample { skill, voxels, proprio: pair.proprio, lang, target, memory: false, fine })
     }
 
     /// `b` samples: with a non-empty `memory`, the first `b - b/2` over the current `skills` and
@@ -249,6 +285,22 @@ pub fn to_batch(samples: Vec<Sample>, grid: usize, action_grid: usize, lang_len:
     let mut prop = Vec::with_capacity(b * 4);
     let mut lang = Vec::with_capacity(b * lang_len * crate::lang::DIM);
     let (mut tv, mut tr, mut tg, mut tc) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let flat =
+        |t: &crate::voxel::DiscreteAction| ((t.voxel[0] * action_grid + t.voxel[1]) * action_grid + t.voxel[2]) as u32;
+    let fine = if samples.iter().all(|s| s.fine.is_some()) && !samples.is_empty() {
+        let mut fv = Vec::with_capacity(b * CHANNELS * n3);
+        let mut ft = Vec::with_capacity(b);
+        for s in &samples {
+            let f = s.fine.as_ref().expect("checked");
+            fv.extend_from_slice(&f.voxels);
+            ft.push(f.target);
+        }
+        Some((Tensor::from_vec(fv, (b, CHANNELS, grid, grid, grid), dev)?, targets_of(&ft, &flat, dev)?))
+    } else if samples.iter().any(|s| s.fine.is_some()) {
+        bail!("a batch with coarse-to-fine crops for some samples only");
+    } else {
+        None
+    };
     for s in &samples {
         vox.extend_from_slice(&s.voxels);
         prop.extend_from_slice(&s.proprio);
@@ -257,7 +309,7 @@ pub fn to_batch(samples: Vec<Sample>, grid: usize, action_grid: usize, lang_len:
         }
         lang.extend_from_slice(&s.lang.tokens);
         let t = &s.target;
-        tv.push(((t.voxel[0] * action_grid + t.voxel[1]) * action_grid + t.voxel[2]) as u32);
+        tv.push(flat(t));
         tr.extend(t.rotation.iter().map(|&r| r as u32));
         tg.push(t.gripper_open as u32);
         tc.push(t.ignore_collisions as u32);
@@ -272,6 +324,25 @@ pub fn to_batch(samples: Vec<Sample>, grid: usize, action_grid: usize, lang_len:
             gripper: Tensor::from_vec(tg, b, dev)?,
             collision: Tensor::from_vec(tc, b, dev)?,
         },
+        fine,
         samples,
+    })
+}
+
+fn targets_of(
+    ts: &[crate::voxel::DiscreteAction],
+    flat: &dyn Fn(&crate::voxel::DiscreteAction) -> u32,
+    dev: &Device,
+) -> Result<QTargets> {
+    let b = ts.len();
+    Ok(QTargets {
+        voxel: Tensor::from_vec(ts.iter().map(flat).collect::<Vec<_>>(), b, dev)?,
+        rotation: Tensor::from_vec(
+            ts.iter().flat_map(|t| t.rotation.map(|r| r as u32)).collect::<Vec<_>>(),
+            (b, 3),
+            dev,
+        )?,
+        gripper: Tensor::from_vec(ts.iter().map(|t| t.gripper_open as u32).collect::<Vec<_>>(), b, dev)?,
+        collision: Tensor::from_vec(ts.iter().map(|t| t.ignore_collisions as u32).collect::<Vec<_>>(), b, dev)?,
     })
 }

@@ -114,34 +114,52 @@ pub fn batch_grads(
         let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
         let batch = to_batch(part, cfg.grid, cfg.action_grid(), cfg.lang_len, &dev)?;
         let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
-        let at = Some(&batch.targets.voxel);
-        let out = policy.model.forward_at(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref(), at)?;
-        let parts = q_loss_parts_soft(&out, &batch.targets, cfg.trans_sigma)?;
-        let mut loss = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
-        // the teacher only where the strategy's loss will read it (memory samples present)
-        let t_out = match teacher {
-            Some(t) if memory.iter().any(|&m| m) => {
-                Some(t.model.forward_at(&batch.voxels, &batch.proprio, &batch.lang, codes.as_ref(), at)?)
-            }
-            _ => None,
-        };
-        let extra = strategy.extra_loss(&LossInput {
-            student: &out,
-            teacher: t_out.as_ref(),
-            memory: &memory,
-            memory_in_batch,
-        })?;
+        // one pass, or coarse-to-fine's two with their losses summed (the same four terms)
+        let mut passes = vec![(&batch.voxels, &batch.targets)];
+        if let Some((v, t)) = &batch.fine {
+            passes.push((v, t));
+        }
+        let mut loss: Option<candle_core::Tensor> = None;
+        let mut part_v = [0f64; 4];
         let mut extra_v = 0.0;
-        if let Some(e) = extra {
-            extra_v = e.to_scalar::<f32>()? as f64;
-            loss = (loss + e)?;
+        for (level, (voxels, targets)) in passes.into_iter().enumerate() {
+            let at = Some(&targets.voxel);
+            let out = policy.model.forward_level(voxels, &batch.proprio, &batch.lang, codes.as_ref(), at, level)?;
+            let parts = q_loss_parts_soft(&out, targets, cfg.trans_sigma)?;
+            let mut l = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
+            for (v, t) in part_v.iter_mut().zip(&parts) {
+                *v += t.to_scalar::<f32>()? as f64 * share;
+            }
+            // the teacher only where the strategy's loss will read it (memory samples present)
+            let t_out = match teacher {
+                Some(t) if memory.iter().any(|&m| m) => Some(t.model.forward_level(
+                    voxels,
+                    &batch.proprio,
+                    &batch.lang,
+                    codes.as_ref(),
+                    at,
+                    level,
+                )?),
+                _ => None,
+            };
+            let extra = strategy.extra_loss(&LossInput {
+                student: &out,
+                teacher: t_out.as_ref(),
+                memory: &memory,
+                memory_in_batch,
+            })?;
+            if let Some(e) = extra {
+                extra_v += e.to_scalar::<f32>()? as f64;
+                l = (l + e)?;
+            }
+            loss = Some(match loss {
+                None => l,
+                Some(acc) => (acc + l)?,
+            });
         }
+        let loss = loss.expect("at least one pass");
         let grads = opt.collect(&loss.backward()?);
-        let mut p = [0f64; 5];
-        for (v, t) in p.iter_mut().zip(&parts) {
-            *v = t.to_scalar::<f32>()? as f64 * share;
-        }
-        p[4] = extra_v;
+        let p = [part_v[0], part_v[1], part_v[2], part_v[3], extra_v];
         Ok((grads, p))
     };
     let results: Vec<Result<_>> = if w == 1 {
@@ -469,7 +487,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     }
 
     let mut cache: BTreeMap<String, SkillData> = BTreeMap::new();
-    let mut batcher = Batcher::new(cfg.grid, cfg.action_grid())?;
+    let mut batcher = Batcher::new(cfg.grid, cfg.action_grid())?.with_crops(cfg.c2f_extent);
     let mut done_this_process = 0u64;
     let t = &setting.train;
     while state.stage < setting.stages.len() {
