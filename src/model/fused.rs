@@ -1058,6 +1058,51 @@ mod tests {
         }
     }
 
+    /// The vendored candle's tiled copy of a transposed layout (a linear weight's gradient) gives
+    /// what indexing the source gives, for 2-D, batched and odd-sized cases, and layouts it does
+    /// not take (a transpose of leading dims, a narrowed view) still copy right.
+    #[test]
+    fn transposed_copies_match_indexing() {
+        let dev = Device::Cpu;
+        let t = |dims: &[usize]| {
+            let n: usize = dims.iter().product();
+            Tensor::from_vec((0..n).map(|i| i as f32 * 0.5 - 3.0).collect::<Vec<_>>(), dims, &dev).unwrap()
+        };
+        // [c, r] -> [r, c]
+        for (c, r) in [(37, 5), (16, 16), (129, 65), (2, 300)] {
+            let a = t(&[c, r]);
+            let got: Vec<f32> = a.t().unwrap().contiguous().unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let src: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+            for i in 0..r {
+                for j in 0..c {
+                    assert_eq!(got[i * c + j], src[j * r + i], "[{c}, {r}] at ({i}, {j})");
+                }
+            }
+        }
+        // batched, a leading 1, and a transpose of leading dims (the generic path)
+        for (dims, d0, d1) in
+            [(vec![3, 17, 20], 1, 2), (vec![1, 4, 6], 1, 2), (vec![4, 5, 6], 0, 1), (vec![2, 3, 4, 5], 2, 3)]
+        {
+            let a = t(&dims);
+            let x = a.transpose(d0, d1).unwrap();
+            let got: Vec<f32> = x.contiguous().unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let src: Vec<f32> = a.flatten_all().unwrap().to_vec1().unwrap();
+            let (xd, xs) = (x.dims().to_vec(), x.stride().to_vec());
+            for (flat, g) in got.iter().enumerate() {
+                let (mut rem, mut off) = (flat, 0);
+                for k in (0..xd.len()).rev() {
+                    off += (rem % xd[k]) * xs[k];
+                    rem /= xd[k];
+                }
+                assert_eq!(*g, src[off], "{dims:?} transposed ({d0}, {d1}) at {flat}");
+            }
+        }
+        let n = t(&[6, 9]).narrow(1, 2, 5).unwrap().t().unwrap();
+        let got: Vec<Vec<f32>> = n.contiguous().unwrap().to_vec2().unwrap();
+        assert_eq!(got[0][0], 2.0 * 0.5 - 3.0);
+        assert_eq!(got[4][5], (5 * 9 + 6) as f32 * 0.5 - 3.0);
+    }
+
     /// The AVX-512 kernels of the shipped skip (and the compile-time-channel kernels) give the bits
     /// of the plain scalar kernels, forward and backward, including negative pre-activations (the
     /// leaky slope) and several chunks of rows.
