@@ -61,6 +61,7 @@ fn train_step(c: &mut Criterion) {
         let batch = samples(cfg.grid, cfg.lang_len, 4);
         for workers in [1usize, 2] {
             g.bench_function(format!("{name}_batch4_threads{workers}"), |b| {
+                opt.threads = workers;
                 b.iter(|| {
                     let (grads, _) = batch_grads(
                         &policy,

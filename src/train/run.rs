@@ -519,6 +519,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         }
         let bank = policy.bank.clone();
         let mut opt = Lamb::new(&policy.map, lamb_cfg, &|n| strategy.trainable(n, m, bank.as_ref()))?;
+        opt.threads = opts.threads;
         if let Some(dir) = resumed_opt.take() {
             checkpoint::load_optimizer(&dir, &mut opt, &state)?;
         }
