@@ -205,6 +205,14 @@ fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
 /// 8-lane accumulators over blocks of 32, reduced (0 + 1, 2 + 3, then the two, then the two
 /// 128-bit halves, then two horizontal adds), then the tail added in order.
 fn candle_sum_sq(x: &[f32]) -> f32 {
+    // without AVX2 candle sums in order (`cpu::scalar_vec_sum`)
+    #[cfg(target_arch = "x86_64")]
+    let blocked = std::arch::is_x86_feature_detected!("avx2");
+    #[cfg(not(target_arch = "x86_64"))]
+    let blocked = false;
+    if !blocked {
+        return x.iter().fold(0f32, |s, &v| s + v * v);
+    }
     let np = x.len() & !31;
     let mut acc = [[0f32; 8]; 4];
     for blk in x[..np].chunks_exact(32) {
