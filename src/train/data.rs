@@ -280,55 +280,42 @@ impl Batcher {
 /// `action_grid`^3.
 pub fn to_batch(samples: Vec<Sample>, grid: usize, action_grid: usize, lang_len: usize, dev: &Device) -> Result<Batch> {
     let b = samples.len();
-    let n3 = grid * grid * grid;
-    let mut vox = Vec::with_capacity(b * CHANNELS * n3);
-    let mut prop = Vec::with_capacity(b * 4);
-    let mut lang = Vec::with_capacity(b * lang_len * crate::lang::DIM);
-    let (mut tv, mut tr, mut tg, mut tc) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let stack = |grids: Vec<&[f32]>| -> Result<Tensor> {
+        Ok(Tensor::from_vec(grids.concat(), (b, CHANNELS, grid, grid, grid), dev)?)
+    };
     let flat =
         |t: &crate::voxel::DiscreteAction| ((t.voxel[0] * action_grid + t.voxel[1]) * action_grid + t.voxel[2]) as u32;
-    let fine = if samples.iter().all(|s| s.fine.is_some()) && !samples.is_empty() {
-        let mut fv = Vec::with_capacity(b * CHANNELS * n3);
-        let mut ft = Vec::with_capacity(b);
-        for s in &samples {
-            let f = s.fine.as_ref().expect("checked");
-            fv.extend_from_slice(&f.voxels);
-            ft.push(f.target);
+    let fine = match samples.iter().map(|s| s.fine.as_ref()).collect::<Option<Vec<_>>>() {
+        Some(f) if b > 0 => {
+            let targets: Vec<_> = f.iter().map(|f| f.target).collect();
+            Some((stack(f.iter().map(|f| &f.voxels[..]).collect())?, targets_of(&targets, &flat, dev)?))
         }
-        Some((Tensor::from_vec(fv, (b, CHANNELS, grid, grid, grid), dev)?, targets_of(&ft, &flat, dev)?))
-    } else if samples.iter().any(|s| s.fine.is_some()) {
-        bail!("a batch with coarse-to-fine crops for some samples only");
-    } else {
-        None
+        _ if samples.iter().any(|s| s.fine.is_some()) => {
+            bail!("a batch with coarse-to-fine crops for some samples only")
+        }
+        _ => None,
     };
+    let mut prop = Vec::with_capacity(b * 4);
+    let mut lang = Vec::with_capacity(b * lang_len * crate::lang::DIM);
     for s in &samples {
-        vox.extend_from_slice(&s.voxels);
         prop.extend_from_slice(&s.proprio);
         if s.lang.mask.len() != lang_len {
             bail!("language features of length {} for a model of lang_len {lang_len}", s.lang.mask.len());
         }
         lang.extend_from_slice(&s.lang.tokens);
-        let t = &s.target;
-        tv.push(flat(t));
-        tr.extend(t.rotation.iter().map(|&r| r as u32));
-        tg.push(t.gripper_open as u32);
-        tc.push(t.ignore_collisions as u32);
     }
+    let targets: Vec<_> = samples.iter().map(|s| s.target).collect();
     Ok(Batch {
-        voxels: Tensor::from_vec(vox, (b, CHANNELS, grid, grid, grid), dev)?,
+        voxels: stack(samples.iter().map(|s| &s.voxels[..]).collect())?,
         proprio: Tensor::from_vec(prop, (b, 4), dev)?,
         lang: Tensor::from_vec(lang, (b, lang_len, crate::lang::DIM), dev)?,
-        targets: QTargets {
-            voxel: Tensor::from_vec(tv, b, dev)?,
-            rotation: Tensor::from_vec(tr, (b, 3), dev)?,
-            gripper: Tensor::from_vec(tg, b, dev)?,
-            collision: Tensor::from_vec(tc, b, dev)?,
-        },
+        targets: targets_of(&targets, &flat, dev)?,
         fine,
         samples,
     })
 }
 
+/// The four discrete targets of a batch as the loss takes them (`flat` names the translation cell).
 fn targets_of(
     ts: &[crate::voxel::DiscreteAction],
     flat: &dyn Fn(&crate::voxel::DiscreteAction) -> u32,
