@@ -427,7 +427,8 @@ impl PerceiverIO {
         let pos = (&self.pos + &self.pos_fixed)?.reshape(sl * sd)?;
         let mut seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
         if level == 1 {
-            let l = self.level.as_ref().expect("a two-pass model has its level vector");
+            let l =
+                self.level.as_ref().ok_or_else(|| candle_core::Error::Msg("a second pass without c2f.level".into()))?;
             seq = seq.broadcast_add(l)?;
         }
         // latents
