@@ -115,6 +115,16 @@ fn softmax_in_place<T: Real>(row: &mut [T]) {
     row.iter_mut().for_each(|v| *v = *v * inv);
 }
 
+/// An output buffer that the attention's gemms write whole; zeroed where an inner dimension is
+/// empty (no keys, no queries or no head width), where gemm writes nothing.
+fn buffer<T: Real>(len: usize, s: &Dims) -> Vec<T> {
+    if s.n == 0 || s.m == 0 || s.d == 0 {
+        vec![T::zero(); len]
+    } else {
+        super::fused::filled_by_kernel(len)
+    }
+}
+
 fn run_tasks(dims: &Dims, f: impl Fn(usize) + Sync + Send) {
     if dims.parallel() {
         (0..dims.tasks()).into_par_iter().for_each(f);
@@ -126,8 +136,10 @@ fn run_tasks(dims: &Dims, f: impl Fn(usize) + Sync + Send) {
 /// Forward: the output `[b, n, h d]` and the probabilities `[b, h, n, m]`.
 fn forward<T: Real + 'static>(q: &[T], kv: &[T], s: &Dims) -> (Vec<T>, Vec<T>) {
     let (n, m, d, inner) = (s.n, s.m, s.d, s.inner());
-    let mut out = vec![T::zero(); s.b * n * inner];
-    let mut probs = vec![T::zero(); s.tasks() * n * m];
+    // every element written below: the tasks' gemms (inner dimensions d and m) cover all of
+    // `probs` and all `h d` columns of `out`
+    let mut out = buffer::<T>(s.b * n * inner, s);
+    let mut probs = buffer::<T>(s.tasks() * n * m, s);
     let (op, pp) = (Ptr(out.as_mut_ptr()), Ptr(probs.as_mut_ptr()));
     let scale = <T as candle_core::WithDType>::from_f64(s.scale);
     run_tasks(s, |t| {
@@ -159,7 +171,8 @@ fn backward<T: Real + 'static>(q: &[T], kv: &[T], probs: &[T], g: &[T], s: &Dims
     run_tasks(s, |t| {
         let (bi, hi) = (t / s.heads, t % s.heads);
         let (dq, dkv) = (dq, dkv);
-        let mut ds = vec![T::zero(); n * m];
+        // written whole by the dP gemm (inner dimension d)
+        let mut ds = buffer(n * m, s);
         // SAFETY: as in `forward`; task t writes only columns hi d .. (hi + 1) d of q, k and v in
         // sample bi's rows of dq / dkv, which no other task writes.
         unsafe {
@@ -194,7 +207,8 @@ fn backward<T: Real + 'static>(q: &[T], kv: &[T], probs: &[T], g: &[T], s: &Dims
 
 /// Self-attention's backward: `dqkv`, laid out as `qkv`.
 fn self_bwd<T: Real + 'static>(qkv: &[T], probs: &[T], g: &[T], s: &Dims) -> Vec<T> {
-    let mut dx = vec![T::zero(); qkv.len()];
+    // q, k and v are the whole width (`SelfAttn::dims`): every element written by `backward`
+    let mut dx = buffer(qkv.len(), s);
     let dp = Ptr(dx.as_mut_ptr());
     backward(qkv, qkv, probs, g, s, dp, dp);
     dx
@@ -202,7 +216,8 @@ fn self_bwd<T: Real + 'static>(qkv: &[T], probs: &[T], g: &[T], s: &Dims) -> Vec
 
 /// Cross-attention's backward: `[dq | dkv]` in one buffer.
 fn cross_bwd<T: Real + 'static>(q: &[T], kv: &[T], probs: &[T], g: &[T], s: &Dims) -> Vec<T> {
-    let mut dx = vec![T::zero(); q.len() + kv.len()];
+    // q is `h d` wide and kv `2 h d` (`CrossAttn::dims`): every element written by `backward`
+    let mut dx = buffer::<T>(q.len() + kv.len(), s);
     let base = dx.as_mut_ptr();
     // SAFETY: dq is the first q.len() elements, dkv the rest
     let (dq, dkv) = (Ptr(base), Ptr(unsafe { base.add(q.len()) }));

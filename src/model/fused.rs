@@ -103,6 +103,18 @@ pub(crate) fn max8<T: Real>(v: &[T]) -> T {
     m
 }
 
+/// An output buffer of `n` elements for a kernel that writes every element before anything reads
+/// it, without the memset of `vec![0; n]` (those memsets were ~3% of a training step, `perf`).
+/// Each caller names the kernel that fills it; the fused ops' tests compare every output with a
+/// reference built from candle's ops, so an element left unwritten would show there.
+pub(crate) fn filled_by_kernel<T: Real>(n: usize) -> Vec<T> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: `T` is f32 or f64 (plain bits, no drop glue), and the caller writes all `n` elements
+    // before any is read.
+    unsafe { v.set_len(n) };
+    v
+}
+
 pub(crate) fn slice<'a, T: candle_core::WithDType>(s: &'a CpuStorage, l: &Layout) -> Result<&'a [T]> {
     let (a, b) =
         l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op on a non-contiguous tensor".into()))?;
@@ -199,13 +211,14 @@ impl CustomOp1 for Softmax {
         let out = match s.dtype() {
             DType::F32 => {
                 let x = slice::<f32>(s, l)?;
-                let mut y = vec![0f32; x.len()];
+                // every row written by `softmax_row`
+                let mut y = filled_by_kernel::<f32>(x.len());
                 rows(x, d, &mut y, d, softmax_row);
                 CpuStorage::F32(y)
             }
             DType::F64 => {
                 let x = slice::<f64>(s, l)?;
-                let mut y = vec![0f64; x.len()];
+                let mut y = filled_by_kernel::<f64>(x.len());
                 rows(x, d, &mut y, d, softmax_row);
                 CpuStorage::F64(y)
             }
@@ -223,7 +236,8 @@ impl CustomOp1 for Softmax {
 struct SoftmaxBwd;
 
 fn softmax_bwd_rows<T: Real>(y: &[T], g: &[T], d: usize) -> Vec<T> {
-    let mut out = vec![T::zero(); y.len()];
+    // every element written by the row loop below
+    let mut out = filled_by_kernel(y.len());
     let f = |(o, (yr, gr)): (&mut [T], (&[T], &[T]))| {
         let dot = sum8(yr.len(), |i| yr[i] * gr[i]);
         for ((o, &p), &q) in o.iter_mut().zip(yr).zip(gr) {
@@ -284,7 +298,8 @@ fn ln_row<T: Real>(x: &[T], w: &[T], b: &[T], y: &mut [T], eps: T) {
 
 fn ln_fwd<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
     let d = w.len();
-    let mut y = vec![T::zero(); x.len()];
+    // every row written by `ln_row`
+    let mut y = filled_by_kernel(x.len());
     let eps = <T as candle_core::WithDType>::from_f64(eps);
     rows(x, d, &mut y, d, |xr, yr| ln_row(xr, w, b, yr, eps));
     y
@@ -294,7 +309,8 @@ fn ln_fwd<T: Real>(x: &[T], w: &[T], b: &[T], eps: f64) -> Vec<T> {
 fn ln_bwd<T: Real>(x: &[T], w: &[T], g: &[T], eps: f64) -> (Vec<T>, Vec<T>, Vec<T>) {
     let d = w.len();
     let eps = <T as candle_core::WithDType>::from_f64(eps);
-    let mut dx = vec![T::zero(); x.len()];
+    // every row written by `ln_bwd_best`'s `Dx` pass
+    let mut dx = filled_by_kernel(x.len());
     // per-row dx in parallel; dw/db summed over rows afterwards in a fixed order
     let c = d * ROWS_PER_TASK;
     let run = |(dxc, (xc, gc)): (&mut [T], (&[T], &[T]))| ln_bwd_best(xc, gc, w, eps, LnPart::Dx(dxc));
@@ -425,7 +441,8 @@ struct BiasAdd;
 
 fn bias_add<T: Real>(x: &[T], b: &[T]) -> Vec<T> {
     let d = b.len();
-    let mut y = vec![T::zero(); x.len()];
+    // every element written by the row loop below
+    let mut y = filled_by_kernel(x.len());
     rows(x, d, &mut y, d, |xr, yr| {
         for i in 0..d {
             yr[i] = xr[i] + b[i];
@@ -434,6 +451,7 @@ fn bias_add<T: Real>(x: &[T], b: &[T]) -> Vec<T> {
     y
 }
 
+#[inline(always)]
 fn col_sums<T: Real>(g: &[T], d: usize) -> Vec<T> {
     let mut s = vec![T::zero(); d];
     for r in g.chunks(d) {
@@ -460,9 +478,19 @@ impl CustomOp2 for BiasAdd {
 
     fn bwd(&self, _x: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let d = b.dim(0)?;
+        // the column sums read the gradient in place
+        let grad_c = grad.contiguous()?;
+        let (gs, gl) = grad_c.storage_and_layout();
+        let gs = cpu(&gs, "bias add bwd")?;
         let db = match grad.dtype() {
-            DType::F32 => Tensor::from_vec(col_sums::<f32>(&to_vec(grad)?, d), d, grad.device())?,
-            DType::F64 => Tensor::from_vec(col_sums::<f64>(&to_vec(grad)?, d), d, grad.device())?,
+            DType::F32 => {
+                let g = slice::<f32>(gs, gl)?;
+                Tensor::from_vec(best(|| col_sums(g, d)), d, grad.device())?
+            }
+            DType::F64 => {
+                let g = slice::<f64>(gs, gl)?;
+                Tensor::from_vec(best(|| col_sums(g, d)), d, grad.device())?
+            }
             dt => candle_core::bail!("bias add bwd: dtype {dt:?}"),
         };
         Ok((Some(grad.clone()), Some(db)))
@@ -489,7 +517,8 @@ fn gelu<T: Real>(g: T) -> T {
 }
 
 fn geglu_fwd<T: Real>(x: &[T], h: usize) -> Vec<T> {
-    let mut y = vec![T::zero(); x.len() / 2];
+    // every element written by the row loop below
+    let mut y = filled_by_kernel(x.len() / 2);
     rows(x, 2 * h, &mut y, h, |xr, yr| {
         for i in 0..h {
             yr[i] = xr[i] * gelu(xr[h + i]);
@@ -499,7 +528,8 @@ fn geglu_fwd<T: Real>(x: &[T], h: usize) -> Vec<T> {
 }
 
 fn geglu_bwd<T: Real>(x: &[T], g: &[T], h: usize) -> Vec<T> {
-    let mut dx = vec![T::zero(); x.len()];
+    // every element (both halves of each row) written by `geglu_bwd_rows_best`
+    let mut dx = filled_by_kernel(x.len());
     let run = |(dr, (xr, gr)): (&mut [T], (&[T], &[T]))| geglu_bwd_rows_best(xr, gr, dr, h);
     // chunks of ROWS_PER_TASK rows of x (2h), g (h) and dx (2h), read in place
     let (cx, cg) = (2 * h * ROWS_PER_TASK, h * ROWS_PER_TASK);
@@ -587,6 +617,85 @@ impl CustomOp1 for Geglu {
 /// `a * gelu(g)` of the two halves of the last dimension (erf GELU, as torch's default).
 pub fn geglu(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Geglu)
+}
+
+// ---------------------------------------------------------------- leaky ReLU
+
+/// `max(x, 0) + slope * min(x, 0)` in one pass, and its gradient in one more, with the bits of
+/// candle-nn's `leaky_relu` composition (five ops forward, a dozen backward, each a full pass):
+/// `x` where `x > 0`, `x * slope` where `x < 0`; the gradient `g`, `g * slope`, and at an exact
+/// zero half of each (candle's maximum and minimum split a tie's gradient between their operands).
+struct LeakyRelu {
+    slope: f64,
+}
+
+fn lrelu_fwd<T: Real>(x: &[T], slope: T) -> Vec<T> {
+    x.iter()
+        .map(|&v| {
+            if v > T::zero() {
+                v
+            } else if v < T::zero() {
+                v * slope
+            } else {
+                T::zero()
+            }
+        })
+        .collect()
+}
+
+fn lrelu_bwd<T: Real>(x: &[T], g: &[T], slope: T) -> Vec<T> {
+    let two = T::one() + T::one();
+    x.iter()
+        .zip(g)
+        .map(|(&v, &g)| {
+            if v > T::zero() {
+                g
+            } else if v < T::zero() {
+                g * slope
+            } else {
+                g / two + g * slope / two
+            }
+        })
+        .collect()
+}
+
+impl CustomOp1 for LeakyRelu {
+    fn name(&self) -> &'static str {
+        "nbagent-leaky-relu"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let out = match s.dtype() {
+            DType::F32 => {
+                let x = slice::<f32>(s, l)?;
+                CpuStorage::F32(best(|| lrelu_fwd(x, self.slope as f32)))
+            }
+            DType::F64 => CpuStorage::F64(lrelu_fwd(slice::<f64>(s, l)?, self.slope)),
+            dt => candle_core::bail!("leaky relu: dtype {dt:?}"),
+        };
+        Ok((out, l.shape().clone()))
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (shape, dev) = (arg.shape().clone(), arg.device().clone());
+        let (arg, grad) = (arg.contiguous()?, grad.contiguous()?);
+        let ((xg, xl), (gg, gl)) = (arg.storage_and_layout(), grad.storage_and_layout());
+        let (xs, gs) = (cpu(&xg, "leaky relu bwd")?, cpu(&gg, "leaky relu bwd")?);
+        let dx = match arg.dtype() {
+            DType::F32 => {
+                let (x, g) = (slice::<f32>(xs, xl)?, slice::<f32>(gs, gl)?);
+                Tensor::from_vec(best(|| lrelu_bwd(x, g, self.slope as f32)), shape, &dev)?
+            }
+            DType::F64 => Tensor::from_vec(lrelu_bwd::<f64>(slice(xs, xl)?, slice(gs, gl)?, self.slope), shape, &dev)?,
+            dt => candle_core::bail!("leaky relu bwd: dtype {dt:?}"),
+        };
+        Ok(Some(dx))
+    }
+}
+
+/// Leaky ReLU with negative slope `slope`, as `candle_nn::ops::leaky_relu` computes it.
+pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(LeakyRelu { slope })
 }
 
 // ---------------------------------------------------------------- voxel skip
@@ -1176,5 +1285,33 @@ mod tests {
         let a = candle_nn::ops::leaky_relu(&h, 0.02).unwrap();
         let want = a.matmul(&g.unsqueeze(2).unwrap()).unwrap().squeeze(2).unwrap();
         close(&voxel_skip(&x, &wb, &g, 0.02).unwrap(), &want, 1e-4);
+    }
+
+    /// The fused leaky ReLU gives candle-nn's composition's bits, forward and backward, including
+    /// exact zeros (where candle's maximum and minimum split the gradient), in f32 and f64.
+    #[test]
+    fn leaky_relu_gives_the_candle_compositions_bits() {
+        let dev = Device::Cpu;
+        for dt in [DType::F32, DType::F64] {
+            let mut v: Vec<f64> = (0..3001).map(|i| ((i * 7919) % 2003) as f64 / 97.0 - 10.0).collect();
+            v.extend([0.0, 0.0, 1e-30, -1e-30, 5.0, -5.0]);
+            let n = v.len();
+            let x =
+                candle_core::Var::from_tensor(&Tensor::from_vec(v, n, &dev).unwrap().to_dtype(dt).unwrap()).unwrap();
+            let up = Tensor::randn(0f32, 1.0, n, &dev).unwrap().to_dtype(dt).unwrap();
+            let bits = |t: &Tensor| -> Vec<u64> {
+                match dt {
+                    DType::F32 => t.to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits() as u64).collect(),
+                    _ => t.to_vec1::<f64>().unwrap().iter().map(|v| v.to_bits()).collect(),
+                }
+            };
+            let fused = leaky_relu(x.as_tensor(), 0.02).unwrap();
+            let want = candle_nn::ops::leaky_relu(x.as_tensor(), 0.02).unwrap();
+            assert_eq!(bits(&fused), bits(&want), "{dt:?} forward");
+            let g_fused = (&fused * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let g_want = (&want * &up).unwrap().sum_all().unwrap().backward().unwrap();
+            let (a, b) = (g_fused.get(x.as_tensor()).unwrap(), g_want.get(x.as_tensor()).unwrap());
+            assert_eq!(bits(a), bits(b), "{dt:?} gradient");
+        }
     }
 }

@@ -35,7 +35,7 @@ use candle_nn::VarBuilder;
 const LRELU: f64 = 0.02;
 
 fn lrelu(x: &Tensor) -> Result<Tensor> {
-    candle_nn::ops::leaky_relu(x, LRELU)
+    super::fused::leaky_relu(x, LRELU)
 }
 
 /// A pre-norm attention block with its feed-forward.
@@ -162,9 +162,16 @@ pub fn patchify(voxels: &Tensor, p: usize) -> Result<Tensor> {
             .contiguous()?
             .reshape(vec![b, q, q, q, p, p, p, f]);
     }
-    let src = voxels.flatten_all()?.to_vec1::<f32>()?;
+    // read in place (a contiguous grid is every observed batch; anything else is copied first)
+    let voxels = voxels.contiguous()?;
+    let (storage, layout) = voxels.storage_and_layout();
+    let src: &[f32] = super::fused::slice(super::fused::cpu(&storage, "patchify")?, layout)?;
     let n3 = n * n * n;
-    let mut dst = vec![0f32; src.len()];
+    if src.len() != b * f * n3 {
+        candle_core::bail!("patchify: {} voxel values for [{b}, {f}, {n}, {n}, {n}]", src.len());
+    }
+    // every element written: the loop visits each voxel of each sample once and writes its f channels
+    let mut dst = super::fused::filled_by_kernel::<f32>(src.len());
     for bi in 0..b {
         let s = &src[bi * f * n3..(bi + 1) * f * n3];
         let d = &mut dst[bi * f * n3..(bi + 1) * f * n3];
