@@ -38,8 +38,9 @@ impl Lamb {
         let data = map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
         let mut params = Vec::new();
         for (name, var) in data.iter().filter(|(n, _)| trainable(n)) {
-            let z = var.as_tensor().zeros_like()?;
-            params.push((name.clone(), var.clone(), z.clone(), z));
+            // two tensors, not two handles of one: the fused step writes each in place
+            let (m, v) = (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
+            params.push((name.clone(), var.clone(), m, v));
         }
         params.sort_by(|a, b| a.0.cmp(&b.0));
         Ok(Lamb { cfg, params, steps: 0, threads: 1 })
@@ -158,23 +159,37 @@ impl Lamb {
             eps: c.eps as f32,
             wd: (c.weight_decay != 0.0).then_some(c.weight_decay as f32),
         };
+        // each variable's moments and weights are updated in place (no allocation, no copy back),
+        // so none of them may share memory with another or with the gradient (the in-place
+        // writes would alias, and their storage locks deadlock): copy any that do
+        let mut grads_own: Vec<Option<Tensor>> = grads.to_vec();
+        for ((_, var, m, v), g) in self.params.iter_mut().zip(grads_own.iter_mut()) {
+            let w = var.as_tensor();
+            if overlaps(m, w)? {
+                *m = m.copy()?;
+            }
+            if overlaps(v, w)? || overlaps(v, m)? {
+                *v = v.copy()?;
+            }
+            if let Some(gt) = g {
+                if overlaps(gt, w)? || overlaps(gt, m)? || overlaps(gt, v)? {
+                    *g = Some(gt.copy()?);
+                }
+            }
+        }
+        let grads = &grads_own[..];
         let params = &self.params;
-        let updated = crate::util::parallel_map(params.len(), self.threads, &|i| -> Result<Option<[Vec<f32>; 3]>> {
+        let done = crate::util::parallel_map(params.len(), self.threads, &|i| -> Result<()> {
             let (_, var, m, v) = &params[i];
-            let Some(g) = &grads[i] else { return Ok(None) };
+            let Some(g) = &grads[i] else { return Ok(()) };
             with_f32(g, |g| {
-                with_f32(m, |m| {
-                    with_f32(v, |v| with_f32(var.as_tensor(), |w| Ok(Some(lamb_update(&k, g, m, v, w, lr)))))
+                with_f32_mut(m, |m| {
+                    with_f32_mut(v, |v| with_f32_mut(var.as_tensor(), |w| lamb_update(&k, g, m, v, w, lr)))
                 })
             })
         });
-        for ((_, var, m, v), u) in self.params.iter_mut().zip(updated) {
-            let Some([m2, v2, w2]) = u? else { continue };
-            let shape = var.as_tensor().shape().clone();
-            let dev = var.as_tensor().device().clone();
-            *m = Tensor::from_vec(m2, shape.clone(), &dev)?;
-            *v = Tensor::from_vec(v2, shape.clone(), &dev)?;
-            var.set(&Tensor::from_vec(w2, shape, &dev)?)?;
+        for d in done {
+            d?;
         }
         self.steps += 1;
         Ok(norm)
@@ -236,50 +251,143 @@ fn candle_sum_sq(x: &[f32]) -> f32 {
 }
 
 /// One variable's update: the new first and second moments and weights.
-fn lamb_update(k: &Consts, g: &[f32], m: &[f32], v: &[f32], w: &[f32], lr: f64) -> [Vec<f32>; 3] {
+fn lamb_update(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut [f32], lr: f64) -> Result<()> {
+    if m.len() != g.len() || v.len() != g.len() || w.len() != g.len() {
+        candle_core::bail!("lamb: {} gradient values for {} weights", g.len(), w.len());
+    }
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked above)
-        return unsafe { lamb_update_avx2(k, g, m, v, w, lr) };
+        unsafe { lamb_update_avx2(k, g, m, v, w, lr) };
+        return Ok(());
     }
-    lamb_update_rows(k, g, m, v, w, lr)
+    lamb_update_rows(k, g, m, v, w, lr, false);
+    Ok(())
 }
 
 /// [`lamb_update_rows`] compiled for AVX2 so that its loops run 8 wide (the same IEEE
-/// operations, so the same bits: no FMA is enabled).
+/// operations, so the same bits: no FMA is enabled), with candle's AVX2 summation order.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn lamb_update_avx2(k: &Consts, g: &[f32], m: &[f32], v: &[f32], w: &[f32], lr: f64) -> [Vec<f32>; 3] {
-    lamb_update_rows(k, g, m, v, w, lr)
+unsafe fn lamb_update_avx2(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut [f32], lr: f64) {
+    lamb_update_rows(k, g, m, v, w, lr, true)
 }
 
+/// One variable's update in place, in two passes: the first writes the moments and sums the
+/// squares of the weights and of the step (in candle's `sum_all` order: [`candle_sum_sq`]), the
+/// second recomputes the step from the new moments (the same operations, so the same values)
+/// and writes the weights. Every operation is the candle-op version's ([`Lamb::step_ops`]):
+/// `x * a + 0` for its scalar multiplies, no FMA.
 #[inline(always)]
-fn lamb_update_rows(k: &Consts, g: &[f32], m: &[f32], v: &[f32], w: &[f32], lr: f64) -> [Vec<f32>; 3] {
-    let gs: Vec<f32>;
-    let g = match k.scale {
-        Some(s) => {
-            gs = g.iter().map(|&x| x * s + 0.0).collect();
-            &gs[..]
+fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut [f32], lr: f64, blocked: bool) {
+    let step = |mi: f32, vi: f32, wi: f32| -> f32 {
+        let s = mi / (vi.sqrt() * 1.0 + k.eps);
+        match k.wd {
+            Some(wd) => s + (wi * wd + 0.0),
+            None => s,
         }
-        None => g,
     };
-    let m2: Vec<f32> = m.iter().zip(g).map(|(&mi, &gi)| (mi * k.b1 + 0.0) + (gi * k.ob1 + 0.0)).collect();
-    let v2: Vec<f32> = v.iter().zip(g).map(|(&vi, &gi)| (vi * k.b2 + 0.0) + ((gi * gi) * k.ob2 + 0.0)).collect();
-    let st: Vec<f32> = match k.wd {
-        Some(wd) => m2
-            .iter()
-            .zip(&v2)
-            .zip(w)
-            .map(|((&mi, &vi), &wi)| mi / (vi.sqrt() * 1.0 + k.eps) + (wi * wd + 0.0))
-            .collect(),
-        None => m2.iter().zip(&v2).map(|(&mi, &vi)| mi / (vi.sqrt() * 1.0 + k.eps)).collect(),
+    let moments = |i: usize, m: &mut [f32], v: &mut [f32]| -> (f32, f32) {
+        let gi = match k.scale {
+            Some(s) => g[i] * s + 0.0,
+            None => g[i],
+        };
+        let mi = (m[i] * k.b1 + 0.0) + (gi * k.ob1 + 0.0);
+        let vi = (v[i] * k.b2 + 0.0) + ((gi * gi) * k.ob2 + 0.0);
+        m[i] = mi;
+        v[i] = vi;
+        (mi, vi)
     };
-    let w_norm = (candle_sum_sq(w).sqrt() as f64).clamp(0.0, 10.0);
-    let s_norm = candle_sum_sq(&st).sqrt() as f64;
+    let n = g.len();
+    let (w_sq, s_sq) = if blocked {
+        // candle's AVX2 `vec_sum`: 32 lanes over whole blocks of 32, reduced, then the tail in order
+        let np = n & !31;
+        let (mut aw, mut as_) = ([0f32; 32], [0f32; 32]);
+        for c in (0..np).step_by(32) {
+            for j in 0..32 {
+                let i = c + j;
+                let (mi, vi) = moments(i, m, v);
+                let si = step(mi, vi, w[i]);
+                aw[j] += w[i] * w[i];
+                as_[j] += si * si;
+            }
+        }
+        let reduce = |a: &[f32; 32]| -> f32 {
+            let mut r = [0f32; 8];
+            for l in 0..8 {
+                r[l] = (a[l] + a[8 + l]) + (a[16 + l] + a[24 + l]);
+            }
+            let t0 = [r[0] + r[4], r[1] + r[5], r[2] + r[6], r[3] + r[7]];
+            (t0[0] + t0[1]) + (t0[2] + t0[3])
+        };
+        let (mut sw, mut ss) = (reduce(&aw), reduce(&as_));
+        for i in np..n {
+            let (mi, vi) = moments(i, m, v);
+            let si = step(mi, vi, w[i]);
+            sw += w[i] * w[i];
+            ss += si * si;
+        }
+        (sw, ss)
+    } else {
+        // candle's scalar `vec_sum`: in order
+        let (mut sw, mut ss) = (0f32, 0f32);
+        for i in 0..n {
+            let (mi, vi) = moments(i, m, v);
+            let si = step(mi, vi, w[i]);
+            sw += w[i] * w[i];
+            ss += si * si;
+        }
+        (sw, ss)
+    };
+    let w_norm = (w_sq.sqrt() as f64).clamp(0.0, 10.0);
+    let s_norm = s_sq.sqrt() as f64;
     let trust = if w_norm == 0.0 || s_norm == 0.0 { 1.0 } else { w_norm / s_norm };
     let a = (lr * trust) as f32;
-    let w2 = w.iter().zip(&st).map(|(&wi, &si)| wi - (si * a + 0.0)).collect();
-    [m2, v2, w2]
+    for i in 0..n {
+        let si = step(m[i], v[i], w[i]);
+        w[i] -= si * a + 0.0;
+    }
+}
+
+/// Whether two contiguous f32 tensors' values share memory.
+fn overlaps(a: &Tensor, b: &Tensor) -> Result<bool> {
+    let span = |t: &Tensor| with_f32(t, |x| Ok(x.as_ptr_range()));
+    let (ra, rb) = (span(a)?, span(b)?);
+    Ok(!ra.is_empty() && !rb.is_empty() && ra.start < rb.end && rb.start < ra.end)
+}
+
+/// Run `f` on a contiguous f32 tensor's values, writable in place (through candle's in-place op,
+/// which takes the storage's write lock). The optimiser's moments are its own tensors; a
+/// variable's values are what `Var::set` would overwrite.
+fn with_f32_mut<R>(t: &Tensor, f: impl FnOnce(&mut [f32]) -> Result<R>) -> Result<R> {
+    struct InPlace<F>(std::cell::RefCell<Option<F>>);
+    impl<F: FnOnce(&mut [f32]) -> Result<()>> candle_core::InplaceOp1 for InPlace<F> {
+        fn name(&self) -> &'static str {
+            "nbagent-lamb-in-place"
+        }
+        fn cpu_fwd(&self, s: &mut candle_core::CpuStorage, l: &candle_core::Layout) -> Result<()> {
+            let f = self
+                .0
+                .borrow_mut()
+                .take()
+                .ok_or_else(|| candle_core::Error::Msg("lamb: in-place op run twice".into()))?;
+            let (a, b) =
+                l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("lamb: a strided tensor".into()))?;
+            match s {
+                candle_core::CpuStorage::F32(x) => f(&mut x[a..b]),
+                _ => candle_core::bail!("lamb: in place on a tensor that is not f32"),
+            }
+        }
+    }
+    let mut out = None;
+    {
+        let op = InPlace(std::cell::RefCell::new(Some(|x: &mut [f32]| {
+            out = Some(f(x)?);
+            Ok(())
+        })));
+        t.inplace_op1(&op)?;
+    }
+    out.ok_or_else(|| candle_core::Error::Msg("lamb: the in-place op did not run".into()))
 }
 
 #[cfg(test)]
@@ -396,6 +504,38 @@ mod tests {
                     assert_eq!(bits(s1), bits(s2), "{name} second moment, step {step}");
                 }
             }
+        }
+    }
+
+    /// The fused step writes moments and weights in place: moments that are one tensor (two
+    /// handles of one buffer) or a gradient that is the weight itself are copied first, so the
+    /// step neither deadlocks nor writes one through the other, and gives the candle ops' bits.
+    #[test]
+    fn the_fused_update_copies_aliased_moments_and_gradients() {
+        let dev = Device::Cpu;
+        let make = || {
+            let map = VarMap::new();
+            let vb = VarBuilder::from_varmap(&map, DType::F32, &dev);
+            vb.get_with_hints(77, "w", candle_nn::Init::Const(0.0)).unwrap();
+            let vals: Vec<f32> = (0..77).map(|i| (i as f32 * 0.3).sin()).collect();
+            map.data().lock().unwrap()["w"].set(&Tensor::new(vals, &dev).unwrap()).unwrap();
+            map
+        };
+        let (ma, mb) = (make(), make());
+        let mut ops = Lamb::new(&ma, LambConfig::default(), &|_| true).unwrap();
+        let mut fused = Lamb::new(&mb, LambConfig::default(), &|_| true).unwrap();
+        let z = fused.params[0].2.clone();
+        fused.params[0].3 = z;
+        for step in 0..3 {
+            let g_ops = vec![Some(ops.params[0].1.as_tensor().clone())];
+            let g_fused = vec![Some(fused.params[0].1.as_tensor().clone())];
+            ops.step_ops(&g_ops, 1e-2, 0.0).unwrap();
+            fused.step_with(&g_fused, 1e-2, 0.0).unwrap();
+            let bits = |t: &Tensor| -> Vec<u32> { t.to_vec1::<f32>().unwrap().into_iter().map(f32::to_bits).collect() };
+            let (a, b) = (&ops.params[0], &fused.params[0]);
+            assert_eq!(bits(a.1.as_tensor()), bits(b.1.as_tensor()), "weights, step {step}");
+            assert_eq!(bits(&a.2), bits(&b.2), "first moment, step {step}");
+            assert_eq!(bits(&a.3), bits(&b.3), "second moment, step {step}");
         }
     }
 
