@@ -7,7 +7,7 @@
 //!
 //! Also times one forward pass of the paper-size model (100^3, 2048 x 512 latents, depth 6).
 
-use criterion::{criterion_group, criterion_main, Criterion};
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use nbagent::config::setting::load_model;
 use nbagent::lang::Encoded;
 use nbagent::model::policy::Policy;
@@ -62,19 +62,18 @@ fn train_step(c: &mut Criterion) {
         for workers in [1usize, 2] {
             g.bench_function(format!("{name}_batch4_threads{workers}"), |b| {
                 opt.threads = workers;
-                b.iter(|| {
-                    let (grads, _) = batch_grads(
-                        &policy,
-                        &opt,
-                        batch.clone(),
-                        None,
-                        workers,
-                        &nbagent::strategy::joint::Joint,
-                        None,
-                    )
-                    .expect("step");
-                    opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
-                })
+                // the samples' copy (the harness's, as the peer's input tensors are made once)
+                // is set up outside the timing; stacking them into the batch's tensors is timed
+                b.iter_batched(
+                    || batch.clone(),
+                    |samples| {
+                        let (grads, _) =
+                            batch_grads(&policy, &opt, samples, None, workers, &nbagent::strategy::joint::Joint, None)
+                                .expect("step");
+                        opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
+                    },
+                    BatchSize::PerIteration,
+                )
             });
         }
     }

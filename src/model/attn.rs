@@ -12,7 +12,7 @@
 //! Tasks are the (sample, head) pairs, split over rayon's threads: each task's arithmetic is the
 //! same whatever thread runs it, so the bits do not depend on the thread count.
 
-use super::fused::{best, max8, slice, sum8, Real, PAR_MIN};
+use super::fused::{max8, slice, sum8, Real, PAR_MIN};
 use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
@@ -155,7 +155,7 @@ fn forward<T: Real + 'static>(q: &[T], kv: &[T], s: &Dims) -> (Vec<T>, Vec<T>) {
             // S = scale q k^T: k^T's (feature i, key j) is kp[j ckv + i]
             mm((n, m, d), p, (m, 1), qp, (s.cq, 1), kp, (1, s.ckv), scale);
             let rows = std::slice::from_raw_parts_mut(p, n * m);
-            best(|| rows.chunks_mut(m).for_each(softmax_in_place));
+            softmax_rows_best(rows, m);
             mm((n, d, m), op.0.add(bi * n * inner + hi * d), (inner, 1), p, (m, 1), vp, (s.ckv, 1), T::one());
         }
     });
@@ -190,19 +190,58 @@ fn backward<T: Real + 'static>(q: &[T], kv: &[T], probs: &[T], g: &[T], s: &Dims
             mm((n, m, d), ds.as_mut_ptr(), (m, 1), gp, (inner, 1), vp, (1, s.ckv), T::one());
             // dS = scale P (dP - rowsum(P dP))
             let pr = std::slice::from_raw_parts(p, n * m);
-            best(|| {
-                for (dr, prow) in ds.chunks_mut(m).zip(pr.chunks(m)) {
-                    let dot = sum8(m, |j| dr[j] * prow[j]);
-                    for (x, &y) in dr.iter_mut().zip(prow) {
-                        *x = y * (*x - dot) * scale;
-                    }
-                }
-            });
+            softmax_grad_best(&mut ds, pr, m, scale);
             // dQ = dS K, dK = dS^T Q
             mm((n, d, m), dqp, (s.cq, 1), ds.as_ptr(), (m, 1), kp, (s.ckv, 1), T::one());
             mm((m, d, n), dkp, (s.ckv, 1), ds.as_ptr(), (1, m), qp, (s.cq, 1), T::one());
         }
     });
+}
+
+/// [`softmax_in_place`] over rows of `m`, compiled for AVX2 + FMA where the CPU has them.
+fn softmax_rows_best<T: Real>(rows: &mut [T], m: usize) {
+    #[inline(always)]
+    fn each<T: Real>(rows: &mut [T], m: usize) {
+        for r in rows.chunks_exact_mut(m) {
+            softmax_in_place(r);
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::fused::has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<T: Real>(rows: &mut [T], m: usize) {
+            each(rows, m)
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { avx2(rows, m) };
+        return;
+    }
+    each(rows, m)
+}
+
+/// `dS = scale P (dP - rowsum(P dP))` in place over rows of `m`, compiled for AVX2 + FMA where
+/// the CPU has them (as a closure handed to `best` it was not inlined, and ran unvectorised).
+fn softmax_grad_best<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
+    #[inline(always)]
+    fn each<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
+        for (dr, prow) in ds.chunks_exact_mut(m).zip(p.chunks_exact(m)) {
+            let dot = sum8(m, |j| dr[j] * prow[j]);
+            for (x, &y) in dr.iter_mut().zip(prow) {
+                *x = y * (*x - dot) * scale;
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if super::fused::has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
+            each(ds, p, m, scale)
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { avx2(ds, p, m, scale) };
+        return;
+    }
+    each(ds, p, m, scale)
 }
 
 /// Self-attention's backward: `dqkv`, laid out as `qkv`.

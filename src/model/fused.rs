@@ -152,7 +152,7 @@ unsafe fn each_row_avx2<T: Real>(
     each_row(input, d_in, out, d_out, f)
 }
 
-fn has_avx2() -> bool {
+pub(crate) fn has_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
@@ -517,14 +517,41 @@ fn gelu<T: Real>(g: T) -> T {
 }
 
 fn geglu_fwd<T: Real>(x: &[T], h: usize) -> Vec<T> {
-    // every element written by the row loop below
+    // every element written by `geglu_fwd_rows_best`
     let mut y = filled_by_kernel(x.len() / 2);
-    rows(x, 2 * h, &mut y, h, |xr, yr| {
-        for i in 0..h {
-            yr[i] = xr[i] * gelu(xr[h + i]);
-        }
-    });
+    let run = |(yc, xc): (&mut [T], &[T])| geglu_fwd_rows_best(xc, yc, h);
+    // chunks of ROWS_PER_TASK rows of x (2h) and y (h)
+    let (cx, cy) = (2 * h * ROWS_PER_TASK, h * ROWS_PER_TASK);
+    if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
+        y.par_chunks_mut(cy).zip(x.par_chunks(cx)).for_each(run);
+    } else {
+        y.chunks_mut(cy).zip(x.chunks(cx)).for_each(run);
+    }
     y
+}
+
+/// GEGLU's forward over consecutive rows, compiled for AVX2 + FMA where the CPU has them (as a
+/// row closure handed to [`rows`] it was not inlined into the AVX2 loop, and ran unvectorised).
+fn geglu_fwd_rows_best<T: Real>(x: &[T], y: &mut [T], h: usize) {
+    #[inline(always)]
+    fn each<T: Real>(x: &[T], y: &mut [T], h: usize) {
+        for (xr, yr) in x.chunks_exact(2 * h).zip(y.chunks_exact_mut(h)) {
+            for i in 0..h {
+                yr[i] = xr[i] * gelu(xr[h + i]);
+            }
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx2() {
+        #[target_feature(enable = "avx2,fma")]
+        fn avx2<T: Real>(x: &[T], y: &mut [T], h: usize) {
+            each(x, y, h)
+        }
+        // SAFETY: the CPU has AVX2 and FMA (checked).
+        unsafe { avx2(x, y, h) };
+        return;
+    }
+    each(x, y, h)
 }
 
 fn geglu_bwd<T: Real>(x: &[T], g: &[T], h: usize) -> Vec<T> {
