@@ -5,8 +5,9 @@
 //! checkpoint must hold: here they are public, in variable-name order.
 
 use candle_core::backprop::GradStore;
-use candle_core::{DType, Result, Tensor, Var};
+use candle_core::{DType, Result, Tensor, TensorId, Var};
 use candle_nn::VarMap;
+use std::collections::HashSet;
 
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct LambConfig {
@@ -30,6 +31,8 @@ pub struct Lamb {
     pub steps: u64,
     /// Workers of the f32 update (variables are independent, so any count gives the same bits).
     pub threads: usize,
+    /// The map's variables left out (frozen), by id.
+    frozen: HashSet<TensorId>,
 }
 
 impl Lamb {
@@ -37,13 +40,21 @@ impl Lamb {
     pub fn new(map: &VarMap, cfg: LambConfig, trainable: &dyn Fn(&str) -> bool) -> Result<Lamb> {
         let data = map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
         let mut params = Vec::new();
+        let frozen = data.iter().filter(|(n, _)| !trainable(n)).map(|(_, v)| v.as_tensor().id()).collect();
         for (name, var) in data.iter().filter(|(n, _)| trainable(n)) {
             // two tensors, not two handles of one: the fused step writes each in place
             let (m, v) = (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
             params.push((name.clone(), var.clone(), m, v));
         }
         params.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(Lamb { cfg, params, steps: 0, threads: 1 })
+        Ok(Lamb { cfg, params, steps: 0, threads: 1, frozen })
+    }
+
+    /// The ids of the variables of the map this optimiser was made from that it does not hold
+    /// (the stage's frozen parameters), for [`candle_core::Tensor::backward_with_frozen`]:
+    /// backward then computes no weight gradient that would be thrown away.
+    pub fn frozen_ids(&self) -> &HashSet<TensorId> {
+        &self.frozen
     }
 
     /// Number of trainable scalars.
@@ -450,6 +461,44 @@ mod tests {
         assert!(last < first * 0.01, "{first} -> {last}");
         let b_now: Vec<f32> = map.data().lock().unwrap()["frozen.b"].as_tensor().to_vec1().unwrap();
         assert_eq!(b_now, vec![1.0; 4]);
+    }
+
+    /// Backward with the optimiser's frozen variables (`frozen_ids`, through the vendored
+    /// candle's `backward_with_frozen`): a frozen layer between two trained ones gets no gradient
+    /// (nor does the input data), and every trained variable's gradient has the bits of a plain
+    /// backward, through a linear chain, a shared input and a residual.
+    #[test]
+    fn frozen_variables_get_no_gradient_and_the_others_the_same_bits() {
+        use candle_core::Module;
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F32, &dev);
+        let l1 = crate::model::layers::linear(12, 16, vb.pp("first")).unwrap();
+        let l2 = crate::model::layers::linear(16, 16, vb.pp("frozen.mid")).unwrap();
+        let l3 = crate::model::layers::linear(16, 3, vb.pp("last")).unwrap();
+        let x = Tensor::randn(0f32, 1.0, (9, 12), &dev).unwrap();
+        let h = l1.forward(&x).unwrap().tanh().unwrap();
+        let y = (l2.forward(&h).unwrap() + &h).unwrap();
+        let loss = l3.forward(&y).unwrap().sqr().unwrap().sum_all().unwrap();
+        let opt = Lamb::new(&map, LambConfig::default(), &|n| !n.starts_with("frozen.")).unwrap();
+        let frozen = opt.frozen_ids().clone();
+        assert_eq!(frozen.len(), 2, "the frozen layer's weight and bias");
+        let all = loss.backward().unwrap();
+        let some = loss.backward_with_frozen(&frozen).unwrap();
+        let data = map.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            let t = var.as_tensor();
+            if name.starts_with("frozen.") {
+                assert!(some.get(t).is_none(), "{name} has a gradient");
+                assert!(all.get(t).is_some());
+            } else {
+                let bits = |g: &Tensor| -> Vec<u32> {
+                    g.flatten_all().unwrap().to_vec1::<f32>().unwrap().into_iter().map(f32::to_bits).collect()
+                };
+                assert_eq!(bits(some.get(t).unwrap()), bits(all.get(t).unwrap()), "{name}");
+            }
+        }
+        assert!(some.get(&x).is_none() && all.get(&x).is_none(), "the input data has no gradient");
     }
 
     /// The fused f32 update (one and two workers) gives the candle-op version's bits: moments,

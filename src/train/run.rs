@@ -109,6 +109,8 @@ pub fn batch_grads(
         chunks.push((part, codes.map(|c| c[start..start + n].to_vec())));
         start += n;
     }
+    // the stage's frozen parameters get no gradient (nor does anything that only they need)
+    let frozen = opt.frozen_ids();
     let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
         let share = part.len() as f64 / b as f64;
         let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
@@ -158,7 +160,7 @@ pub fn batch_grads(
             });
         }
         let loss = loss.expect("at least one pass");
-        let grads = opt.collect(&loss.backward()?);
+        let grads = opt.collect(&loss.backward_with_frozen(frozen)?);
         let p = [part_v[0], part_v[1], part_v[2], part_v[3], extra_v];
         Ok((grads, p))
     };
