@@ -140,8 +140,9 @@ impl Lamb {
         Ok(norm)
     }
 
-    /// [`Lamb::step_ops`] for f32 in one pass over each variable's moments and one over its
-    /// weights, reading every tensor in place, variables side by side on `threads` workers. Every
+    /// [`Lamb::step_ops`] for f32 in two passes over each variable (moments and norms, then
+    /// weights: [`lamb_update_rows`]), reading and writing every tensor in place, variables side
+    /// by side on `threads` workers. Every
     /// operation is the one candle's ops do, in their order and rounding: a scalar multiply is
     /// candle's affine `x * a + 0`, no FMA, and the norms' sums follow candle's `sum_all` on
     /// this machine (four 8-lane accumulators, their pairwise reduction, the tail in order). The
