@@ -9,40 +9,11 @@
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use nbagent::config::setting::load_model;
-use nbagent::lang::Encoded;
 use nbagent::model::policy::Policy;
-use nbagent::train::data::Sample;
+use nbagent::train::data::synthetic_samples;
 use nbagent::train::run::batch_grads;
 use nbagent::train::{Lamb, LambConfig};
-use nbagent::voxel::{DiscreteAction, CHANNELS};
-use rand::Rng;
-use std::sync::Arc;
 use std::time::Instant;
-
-fn samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> {
-    let mut rng = nbagent::util::rng_for(0, "bench-policy");
-    (0..b)
-        .map(|i| Sample {
-            skill: i % 2,
-            voxels: (0..CHANNELS * grid * grid * grid).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
-            proprio: [1.0, 0.04, 0.04, 0.5],
-            lang: Arc::new(Encoded {
-                tokens: (0..lang_len * 384).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
-                mask: vec![1.0; lang_len],
-                sentence: vec![0.05; 384],
-                n_tokens: lang_len,
-            }),
-            target: DiscreteAction {
-                voxel: [i * 3 % grid, 5, 7],
-                rotation: [0, 36, 71],
-                gripper_open: i % 2 == 0,
-                ignore_collisions: false,
-            },
-            memory: false,
-            fine: None,
-        })
-        .collect()
-}
 
 fn train_step(c: &mut Criterion) {
     nbagent::util::set_compute_threads(1);
@@ -58,7 +29,7 @@ fn train_step(c: &mut Criterion) {
         let policy = Policy::new(cfg, false, 0).expect("builds");
         eprintln!("{name}: {} parameters", policy.total_params());
         let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).expect("optimiser");
-        let batch = samples(cfg.grid, cfg.lang_len, 4);
+        let batch = synthetic_samples(cfg.grid, cfg.lang_len, 4);
         for workers in [1usize, 2] {
             g.bench_function(format!("{name}_batch4_threads{workers}"), |b| {
                 opt.threads = workers;
@@ -85,7 +56,7 @@ fn paper_forward(_c: &mut Criterion) {
     let t = Instant::now();
     let policy = Policy::new(&cfg, false, 0).expect("builds");
     let built = t.elapsed().as_secs_f64();
-    let s = samples(cfg.grid, cfg.lang_len, 1);
+    let s = synthetic_samples(cfg.grid, cfg.lang_len, 1);
     let batch = nbagent::train::data::to_batch(s, cfg.grid, cfg.action_grid(), cfg.lang_len, &candle_core::Device::Cpu)
         .expect("batch");
     let t = Instant::now();

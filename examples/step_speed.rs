@@ -3,14 +3,9 @@
 //! [voxel_skip]`. Prints each step's time, then the median and the best. The profile shares in the
 //! README's Benchmarks are from `perf record target/release/examples/step_speed 50 1`.
 use nbagent::config::setting::load_model;
-use nbagent::lang::Encoded;
 use nbagent::model::policy::Policy;
-use nbagent::train::data::Sample;
 use nbagent::train::run::batch_grads;
 use nbagent::train::{Lamb, LambConfig};
-use nbagent::voxel::{DiscreteAction, CHANNELS};
-use rand::Rng;
-use std::sync::Arc;
 use std::time::Instant;
 
 fn main() {
@@ -25,29 +20,7 @@ fn main() {
     let policy = Policy::new(&cfg, false, 0).unwrap();
     let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).unwrap();
     opt.threads = workers;
-    let mut rng = nbagent::util::rng_for(0, "bench-policy");
-    let grid = cfg.grid;
-    let batch: Vec<Sample> = (0..4)
-        .map(|i| Sample {
-            skill: i % 2,
-            voxels: (0..CHANNELS * grid * grid * grid).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
-            proprio: [1.0, 0.04, 0.04, 0.5],
-            lang: Arc::new(Encoded {
-                tokens: (0..cfg.lang_len * 384).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
-                mask: vec![1.0; cfg.lang_len],
-                sentence: vec![0.05; 384],
-                n_tokens: cfg.lang_len,
-            }),
-            target: DiscreteAction {
-                voxel: [i * 3 % grid, 5, 7],
-                rotation: [0, 36, 71],
-                gripper_open: i % 2 == 0,
-                ignore_collisions: false,
-            },
-            memory: false,
-            fine: None,
-        })
-        .collect();
+    let batch = nbagent::train::data::synthetic_samples(cfg.grid, cfg.lang_len, 4);
     let mut times = vec![];
     for _ in 0..n {
         let t = Instant::now();

@@ -276,6 +276,34 @@ impl Batcher {
     }
 }
 
+/// `b` synthetic training samples for speed measurements (`cargo bench --bench policy`,
+/// `examples/step_speed.rs`): voxels and language tokens uniform in [-1, 1) from the seeded
+/// stream `"bench-policy"`, fixed proprio and targets, alternating two skills.
+pub fn synthetic_samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> {
+    let mut rng = crate::util::rng_for(0, "bench-policy");
+    (0..b)
+        .map(|i| Sample {
+            skill: i % 2,
+            voxels: (0..CHANNELS * grid * grid * grid).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+            proprio: [1.0, 0.04, 0.04, 0.5],
+            lang: Arc::new(Encoded {
+                tokens: (0..lang_len * 384).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+                mask: vec![1.0; lang_len],
+                sentence: vec![0.05; 384],
+                n_tokens: lang_len,
+            }),
+            target: crate::voxel::DiscreteAction {
+                voxel: [i * 3 % grid, 5, 7],
+                rotation: [0, 36, 71],
+                gripper_open: i % 2 == 0,
+                ignore_collisions: false,
+            },
+            memory: false,
+            fine: None,
+        })
+        .collect()
+}
+
 /// Stack samples into tensors: voxels on `grid`^3, translation targets as flat indices into
 /// `action_grid`^3.
 pub fn to_batch(samples: Vec<Sample>, grid: usize, action_grid: usize, lang_len: usize, dev: &Device) -> Result<Batch> {
