@@ -12,7 +12,7 @@
 //! Tasks are the (sample, head) pairs, split over rayon's threads: each task's arithmetic is the
 //! same whatever thread runs it, so the bits do not depend on the thread count.
 
-use super::fused::{max8, slice, sum8, Real, PAR_MIN};
+use super::fused::{max8, slice, sum8_zip, Real, PAR_MIN};
 use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
@@ -111,7 +111,7 @@ unsafe fn mm<T: Real + 'static>(
 fn softmax_in_place<T: Real>(row: &mut [T]) {
     let mx = max8(row);
     row.iter_mut().for_each(|v| *v = (*v - mx).fexp());
-    let inv = T::one() / sum8(row.len(), |i| row[i]);
+    let inv = T::one() / sum8_zip(row, row, row, |v, _, _| v);
     row.iter_mut().for_each(|v| *v = *v * inv);
 }
 
@@ -225,7 +225,7 @@ fn softmax_grad_best<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
     #[inline(always)]
     fn each<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
         for (dr, prow) in ds.chunks_exact_mut(m).zip(p.chunks_exact(m)) {
-            let dot = sum8(m, |j| dr[j] * prow[j]);
+            let dot = sum8_zip(dr, prow, dr, |d, p, _| d * p);
             for (x, &y) in dr.iter_mut().zip(prow) {
                 *x = y * (*x - dot) * scale;
             }

@@ -67,6 +67,8 @@ impl Real for f64 {
 
 /// Sum of `f(i)` for `i` in `0..n` in 8 interleaved partial sums (a fixed order, so the bits are
 /// fixed too): a plain `+=` chain is one long dependency that neither vectorises nor pipelines.
+/// Over slices, [`sum8_zip`] gives the same bits and vectorises (this one's closure indexes with
+/// a bounds check per lane, which keeps it scalar).
 #[inline(always)]
 pub(crate) fn sum8<T: Real>(n: usize, f: impl Fn(usize) -> T) -> T {
     let mut acc = [T::zero(); 8];
@@ -81,6 +83,27 @@ pub(crate) fn sum8<T: Real>(n: usize, f: impl Fn(usize) -> T) -> T {
     let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
     for j in full..n {
         s = s + f(j);
+    }
+    s
+}
+
+/// [`sum8`] of `f(a[i], b[i], c[i])` over `i` in `0..a.len()`, in the same order and so with the
+/// same bits, but over `chunks_exact(8)` of the slices, which the compiler vectorises (the
+/// softmax's and LayerNorm's row sums ran as scalar adds, `perf annotate`). `b` and `c` must be
+/// at least as long as `a`; a caller with fewer operands passes `a` again and ignores it.
+#[inline(always)]
+pub(crate) fn sum8_zip<T: Real>(a: &[T], b: &[T], c: &[T], f: impl Fn(T, T, T) -> T) -> T {
+    let n = a.len();
+    let (b, c) = (&b[..n], &c[..n]);
+    let mut acc = [T::zero(); 8];
+    for ((x, y), z) in a.chunks_exact(8).zip(b.chunks_exact(8)).zip(c.chunks_exact(8)) {
+        for l in 0..8 {
+            acc[l] = acc[l] + f(x[l], y[l], z[l]);
+        }
+    }
+    let mut s = ((acc[0] + acc[4]) + (acc[1] + acc[5])) + ((acc[2] + acc[6]) + (acc[3] + acc[7]));
+    for j in n / 8 * 8..n {
+        s = s + f(a[j], b[j], c[j]);
     }
     s
 }
@@ -197,7 +220,7 @@ fn softmax_row<T: Real>(x: &[T], y: &mut [T]) {
     for (o, &v) in y.iter_mut().zip(x) {
         *o = (v - m).fexp();
     }
-    let inv = T::one() / sum8(y.len(), |i| y[i]);
+    let inv = T::one() / sum8_zip(y, y, y, |v, _, _| v);
     y.iter_mut().for_each(|o| *o = *o * inv);
 }
 
@@ -239,7 +262,7 @@ fn softmax_bwd_rows<T: Real>(y: &[T], g: &[T], d: usize) -> Vec<T> {
     // every element written by the row loop below
     let mut out = filled_by_kernel(y.len());
     let f = |(o, (yr, gr)): (&mut [T], (&[T], &[T]))| {
-        let dot = sum8(yr.len(), |i| yr[i] * gr[i]);
+        let dot = sum8_zip(yr, gr, yr, |p, q, _| p * q);
         for ((o, &p), &q) in o.iter_mut().zip(yr).zip(gr) {
             *o = p * (q - dot);
         }
@@ -282,8 +305,8 @@ struct LayerNormOp {
 #[inline(always)]
 fn mean_var<T: Real>(x: &[T]) -> (T, T) {
     let n = <T as candle_core::WithDType>::from_f64(x.len() as f64);
-    let mean = sum8(x.len(), |i| x[i]) / n;
-    let var = sum8(x.len(), |i| (x[i] - mean) * (x[i] - mean)) / n;
+    let mean = sum8_zip(x, x, x, |v, _, _| v) / n;
+    let var = sum8_zip(x, x, x, |v, _, _| (v - mean) * (v - mean)) / n;
     (mean, var)
 }
 
@@ -356,8 +379,8 @@ fn ln_bwd_rows<T: Real>(x: &[T], g: &[T], w: &[T], eps: T, part: LnPart<'_, T>) 
             for (dxr, (xr, gr)) in dx.chunks_exact_mut(d).zip(x.chunks_exact(d).zip(g.chunks_exact(d))) {
                 let (mean, var) = mean_var(xr);
                 let inv = T::one() / (var + eps).sqrt();
-                let s1 = sum8(d, |i| gr[i] * w[i]);
-                let s2 = sum8(d, |i| gr[i] * w[i] * (xr[i] - mean) * inv);
+                let s1 = sum8_zip(gr, w, xr, |g, w, _| g * w);
+                let s2 = sum8_zip(gr, w, xr, |g, w, x| g * w * (x - mean) * inv);
                 let (m1, m2) = (s1 / n, s2 / n);
                 for i in 0..d {
                     let xh = (xr[i] - mean) * inv;

@@ -315,12 +315,26 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
         // candle's AVX2 `vec_sum`: 32 lanes over whole blocks of 32, reduced, then the tail in order
         let np = n & !31;
         let (mut aw, mut as_) = ([0f32; 32], [0f32; 32]);
-        for c in (0..np).step_by(32) {
+        // over chunks of 32, so that no lane is bounds-checked and the block vectorises (indexing
+        // through `moments` kept part of it scalar, `perf annotate`); the same operations per element
+        let (gc, mc, vc, wc) = (
+            g[..np].chunks_exact(32),
+            m[..np].chunks_exact_mut(32),
+            v[..np].chunks_exact_mut(32),
+            w[..np].chunks_exact(32),
+        );
+        for (((gb, mb), vb), wb) in gc.zip(mc).zip(vc).zip(wc) {
             for j in 0..32 {
-                let i = c + j;
-                let (mi, vi) = moments(i, m, v);
-                let si = step(mi, vi, w[i]);
-                aw[j] += w[i] * w[i];
+                let gi = match k.scale {
+                    Some(s) => gb[j] * s + 0.0,
+                    None => gb[j],
+                };
+                let mi = (mb[j] * k.b1 + 0.0) + (gi * k.ob1 + 0.0);
+                let vi = (vb[j] * k.b2 + 0.0) + ((gi * gi) * k.ob2 + 0.0);
+                mb[j] = mi;
+                vb[j] = vi;
+                let si = step(mi, vi, wb[j]);
+                aw[j] += wb[j] * wb[j];
                 as_[j] += si * si;
             }
         }
@@ -355,9 +369,9 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
     let s_norm = s_sq.sqrt() as f64;
     let trust = if w_norm == 0.0 || s_norm == 0.0 { 1.0 } else { w_norm / s_norm };
     let a = (lr * trust) as f32;
-    for i in 0..n {
-        let si = step(m[i], v[i], w[i]);
-        w[i] -= si * a + 0.0;
+    for ((wi, &mi), &vi) in w.iter_mut().zip(&m[..n]).zip(&v[..n]) {
+        let si = step(mi, vi, *wi);
+        *wi -= si * a + 0.0;
     }
 }
 
