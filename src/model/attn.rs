@@ -207,6 +207,16 @@ fn softmax_rows_best<T: Real>(rows: &mut [T], m: usize) {
         }
     }
     #[cfg(target_arch = "x86_64")]
+    if super::fused::has_avx512() {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512<T: Real>(rows: &mut [T], m: usize) {
+            each(rows, m)
+        }
+        // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
+        unsafe { avx512(rows, m) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if super::fused::has_avx2() {
         #[target_feature(enable = "avx2,fma")]
         fn avx2<T: Real>(rows: &mut [T], m: usize) {

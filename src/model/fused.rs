@@ -608,6 +608,16 @@ fn geglu_fwd_rows_best<T: Real>(x: &[T], y: &mut [T], e: &mut [T], h: usize) {
         }
     }
     #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512<T: Real>(x: &[T], y: &mut [T], e: &mut [T], h: usize) {
+            each(x, y, e, h)
+        }
+        // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
+        unsafe { avx512(x, y, e, h) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
     if has_avx2() {
         #[target_feature(enable = "avx2,fma")]
         fn avx2<T: Real>(x: &[T], y: &mut [T], e: &mut [T], h: usize) {
@@ -668,6 +678,16 @@ fn geglu_bwd_rows_best<T: Real>(x: &[T], g: &[T], e: &[T], dx: &mut [T], h: usiz
                 }
             }
         }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if has_avx512() {
+        #[target_feature(enable = "avx512f,avx2,fma")]
+        fn avx512<T: Real>(x: &[T], g: &[T], e: &[T], dx: &mut [T], h: usize) {
+            each(x, g, e, dx, h)
+        }
+        // SAFETY: the CPU has AVX-512F, AVX2 and FMA (checked).
+        unsafe { avx512(x, g, e, dx, h) };
+        return;
     }
     #[cfg(target_arch = "x86_64")]
     if has_avx2() {
@@ -1078,7 +1098,7 @@ mod skip16 {
     }
 }
 
-fn has_avx512() -> bool {
+pub(crate) fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
