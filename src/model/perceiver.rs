@@ -179,12 +179,26 @@ pub fn patchify(voxels: &Tensor, p: usize) -> Result<Tensor> {
             let (qx, px) = (x / p, x % p);
             for y in 0..n {
                 let (qy, py) = (y / p, y % p);
+                let from = (x * n + y) * n;
+                if f == CHANNELS {
+                    // the channels' rows of this (x, y) line, each n long: no bounds check per value
+                    let line: [&[f32]; CHANNELS] = std::array::from_fn(|c| &s[c * n3 + from..][..n]);
+                    for z in 0..n {
+                        let (qz, pz) = (z / p, z % p);
+                        let at = ((((qx * q + qy) * q + qz) * p + px) * p + py) * p + pz;
+                        let o: &mut [f32; CHANNELS] =
+                            (&mut d[at * CHANNELS..][..CHANNELS]).try_into().expect("CHANNELS values");
+                        for c in 0..CHANNELS {
+                            o[c] = line[c][z];
+                        }
+                    }
+                    continue;
+                }
                 for z in 0..n {
                     let (qz, pz) = (z / p, z % p);
                     let at = ((((qx * q + qy) * q + qz) * p + px) * p + py) * p + pz;
-                    let from = (x * n + y) * n + z;
                     for (c, o) in d[at * f..(at + 1) * f].iter_mut().enumerate() {
-                        *o = s[c * n3 + from];
+                        *o = s[c * n3 + from + z];
                     }
                 }
             }
