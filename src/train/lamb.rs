@@ -299,16 +299,15 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
             None => s,
         }
     };
-    let moments = |i: usize, m: &mut [f32], v: &mut [f32]| -> (f32, f32) {
+    // one element's new moments, written in place and returned
+    let moments = |gi: f32, m: &mut f32, v: &mut f32| -> (f32, f32) {
         let gi = match k.scale {
-            Some(s) => g[i] * s + 0.0,
-            None => g[i],
+            Some(s) => gi * s + 0.0,
+            None => gi,
         };
-        let mi = (m[i] * k.b1 + 0.0) + (gi * k.ob1 + 0.0);
-        let vi = (v[i] * k.b2 + 0.0) + ((gi * gi) * k.ob2 + 0.0);
-        m[i] = mi;
-        v[i] = vi;
-        (mi, vi)
+        *m = (*m * k.b1 + 0.0) + (gi * k.ob1 + 0.0);
+        *v = (*v * k.b2 + 0.0) + ((gi * gi) * k.ob2 + 0.0);
+        (*m, *v)
     };
     let n = g.len();
     let (w_sq, s_sq) = if blocked {
@@ -316,7 +315,7 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
         let np = n & !31;
         let (mut aw, mut as_) = ([0f32; 32], [0f32; 32]);
         // over chunks of 32, so that no lane is bounds-checked and the block vectorises (indexing
-        // through `moments` kept part of it scalar, `perf annotate`); the same operations per element
+        // the slices by element kept part of it scalar, `perf annotate`); the same operations per element
         let (gc, mc, vc, wc) = (
             g[..np].chunks_exact(32),
             m[..np].chunks_exact_mut(32),
@@ -325,14 +324,7 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
         );
         for (((gb, mb), vb), wb) in gc.zip(mc).zip(vc).zip(wc) {
             for j in 0..32 {
-                let gi = match k.scale {
-                    Some(s) => gb[j] * s + 0.0,
-                    None => gb[j],
-                };
-                let mi = (mb[j] * k.b1 + 0.0) + (gi * k.ob1 + 0.0);
-                let vi = (vb[j] * k.b2 + 0.0) + ((gi * gi) * k.ob2 + 0.0);
-                mb[j] = mi;
-                vb[j] = vi;
+                let (mi, vi) = moments(gb[j], &mut mb[j], &mut vb[j]);
                 let si = step(mi, vi, wb[j]);
                 aw[j] += wb[j] * wb[j];
                 as_[j] += si * si;
@@ -348,7 +340,7 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
         };
         let (mut sw, mut ss) = (reduce(&aw), reduce(&as_));
         for i in np..n {
-            let (mi, vi) = moments(i, m, v);
+            let (mi, vi) = moments(g[i], &mut m[i], &mut v[i]);
             let si = step(mi, vi, w[i]);
             sw += w[i] * w[i];
             ss += si * si;
@@ -358,7 +350,7 @@ fn lamb_update_rows(k: &Consts, g: &[f32], m: &mut [f32], v: &mut [f32], w: &mut
         // candle's scalar `vec_sum`: in order
         let (mut sw, mut ss) = (0f32, 0f32);
         for i in 0..n {
-            let (mi, vi) = moments(i, m, v);
+            let (mi, vi) = moments(g[i], &mut m[i], &mut v[i]);
             let si = step(mi, vi, w[i]);
             sw += w[i] * w[i];
             ss += si * si;
