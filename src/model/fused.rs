@@ -296,6 +296,38 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Softmax)
 }
 
+// ---------------------------------------------------------------- values kept for a backward
+
+/// Values a fused op's forward computes and its backward reuses (the same values, so the same bits).
+#[derive(Debug)]
+enum Kept {
+    F32(Vec<f32>),
+    F64(Vec<f64>),
+}
+
+/// Where a forward leaves its [`Kept`] values for the backward, which takes them.
+type Saved = std::sync::Arc<std::sync::Mutex<Option<Kept>>>;
+
+/// A slot for an op whose output will be differentiated (any of `inputs` tracks a gradient), else
+/// none: inference keeps nothing.
+fn saved_if_tracked(inputs: &[&Tensor]) -> Option<Saved> {
+    inputs.iter().any(|t| t.track_op()).then(|| std::sync::Arc::new(std::sync::Mutex::new(None)))
+}
+
+fn store(saved: &Option<Saved>, kept: Option<Kept>, op: &str) -> Result<()> {
+    if let Some(s) = saved {
+        *s.lock().map_err(|_| candle_core::Error::Msg(format!("{op}: a poisoned lock")))? = kept;
+    }
+    Ok(())
+}
+
+fn take(saved: &Option<Saved>, op: &str) -> Result<Option<Kept>> {
+    match saved {
+        Some(s) => Ok(s.lock().map_err(|_| candle_core::Error::Msg(format!("{op}: a poisoned lock")))?.take()),
+        None => Ok(None),
+    }
+}
+
 // ---------------------------------------------------------------- LayerNorm
 
 /// LayerNorm; `saved` (when the input tracks a gradient) receives each row's mean and
@@ -303,17 +335,9 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
 /// them twice more (the same function of the same row, so the same bits).
 struct LayerNormOp {
     eps: f64,
-    saved: Option<SavedStats>,
+    /// per row `[mean, 1 / sqrt(var + eps)]`, `[rows, 2]`
+    saved: Option<Saved>,
 }
-
-/// Per row `[mean, 1 / sqrt(var + eps)]` of a LayerNorm forward, `[rows, 2]`.
-#[derive(Debug)]
-enum RowStats {
-    F32(Vec<f32>),
-    F64(Vec<f64>),
-}
-
-type SavedStats = std::sync::Arc<std::sync::Mutex<Option<RowStats>>>;
 
 #[inline(always)]
 fn mean_var<T: Real>(x: &[T]) -> (T, T) {
@@ -488,17 +512,15 @@ impl CustomOp3 for LayerNormOp {
         let (out, st) = match s1.dtype() {
             DType::F32 => {
                 let (y, st) = ln_fwd(slice::<f32>(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, self.eps, keep);
-                (CpuStorage::F32(y), st.map(RowStats::F32))
+                (CpuStorage::F32(y), st.map(Kept::F32))
             }
             DType::F64 => {
                 let (y, st) = ln_fwd(slice::<f64>(s1, l1)?, slice(s2, l2)?, slice(s3, l3)?, self.eps, keep);
-                (CpuStorage::F64(y), st.map(RowStats::F64))
+                (CpuStorage::F64(y), st.map(Kept::F64))
             }
             dt => candle_core::bail!("layer norm: dtype {dt:?}"),
         };
-        if let Some(saved) = &self.saved {
-            *saved.lock().map_err(|_| candle_core::Error::Msg("layer norm: a poisoned lock".into()))? = st;
-        }
+        store(&self.saved, st, "layer norm")?;
         Ok((out, l1.shape().clone()))
     }
 
@@ -515,14 +537,11 @@ impl CustomOp3 for LayerNormOp {
         let (x, grad) = (x.contiguous()?, grad.contiguous()?);
         let ((xg, xl), (gg, gl)) = (x.storage_and_layout(), grad.storage_and_layout());
         let (xs, gs) = (cpu(&xg, "layer norm bwd")?, cpu(&gg, "layer norm bwd")?);
-        let saved = match &self.saved {
-            Some(s) => s.lock().map_err(|_| candle_core::Error::Msg("layer norm: a poisoned lock".into()))?.take(),
-            None => None,
-        };
+        let saved = take(&self.saved, "layer norm")?;
         let (dx, dw, db) = match x.dtype() {
             DType::F32 => {
                 let st = match &saved {
-                    Some(RowStats::F32(v)) => Some(&v[..]),
+                    Some(Kept::F32(v)) => Some(&v[..]),
                     _ => None,
                 };
                 let (a, b, c) = ln_bwd::<f32>(slice(xs, xl)?, &to_vec(w)?, slice(gs, gl)?, st, self.eps);
@@ -530,7 +549,7 @@ impl CustomOp3 for LayerNormOp {
             }
             DType::F64 => {
                 let st = match &saved {
-                    Some(RowStats::F64(v)) => Some(&v[..]),
+                    Some(Kept::F64(v)) => Some(&v[..]),
                     _ => None,
                 };
                 let (a, b, c) = ln_bwd::<f64>(slice(xs, xl)?, &to_vec(w)?, slice(gs, gl)?, st, self.eps);
@@ -544,9 +563,7 @@ impl CustomOp3 for LayerNormOp {
 
 /// LayerNorm over the last dimension with weight and bias, with a backward for all three.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
-    let saved =
-        (x.track_op() || w.track_op() || b.track_op()).then(|| std::sync::Arc::new(std::sync::Mutex::new(None)));
-    x.contiguous()?.apply_op3(w, b, LayerNormOp { eps, saved })
+    x.contiguous()?.apply_op3(w, b, LayerNormOp { eps, saved: saved_if_tracked(&[x, w, b]) })
 }
 
 // ---------------------------------------------------------------- bias add
@@ -624,17 +641,9 @@ pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// per hidden unit, which the backward reuses instead of computing the erf again (it was about
 /// half of the backward's arithmetic): the same values, so the same bits.
 struct Geglu {
-    saved: Option<SavedErf>,
+    /// `1 + erf(g / sqrt 2)`, `[rows, h]`
+    saved: Option<Saved>,
 }
-
-/// `1 + erf(g / sqrt 2)` of a GEGLU forward, `[rows, h]`.
-#[derive(Debug)]
-enum Erf1 {
-    F32(Vec<f32>),
-    F64(Vec<f64>),
-}
-
-type SavedErf = std::sync::Arc<std::sync::Mutex<Option<Erf1>>>;
 
 const FRAC_1_SQRT_2: f64 = std::f64::consts::FRAC_1_SQRT_2;
 /// 1 / sqrt(2 pi)
@@ -822,17 +831,15 @@ impl CustomOp1 for Geglu {
         let (out, e) = match s.dtype() {
             DType::F32 => {
                 let (y, e) = geglu_fwd(slice::<f32>(s, l)?, two_h / 2, keep);
-                (CpuStorage::F32(y), e.map(Erf1::F32))
+                (CpuStorage::F32(y), e.map(Kept::F32))
             }
             DType::F64 => {
                 let (y, e) = geglu_fwd(slice::<f64>(s, l)?, two_h / 2, keep);
-                (CpuStorage::F64(y), e.map(Erf1::F64))
+                (CpuStorage::F64(y), e.map(Kept::F64))
             }
             dt => candle_core::bail!("geglu: dtype {dt:?}"),
         };
-        if let Some(saved) = &self.saved {
-            *saved.lock().map_err(|_| candle_core::Error::Msg("geglu: a poisoned lock".into()))? = e;
-        }
+        store(&self.saved, e, "geglu")?;
         Ok((out, Shape::from(out_dims)))
     }
 
@@ -843,15 +850,12 @@ impl CustomOp1 for Geglu {
         let (arg, grad) = (arg.contiguous()?, grad.contiguous()?);
         let ((xg, xl), (gg, gl)) = (arg.storage_and_layout(), grad.storage_and_layout());
         let (xs, gs) = (cpu(&xg, "geglu bwd")?, cpu(&gg, "geglu bwd")?);
-        let saved = match &self.saved {
-            Some(s) => s.lock().map_err(|_| candle_core::Error::Msg("geglu: a poisoned lock".into()))?.take(),
-            None => None,
-        };
+        let saved = take(&self.saved, "geglu")?;
         let dx = match (arg.dtype(), saved) {
-            (DType::F32, Some(Erf1::F32(e))) => {
+            (DType::F32, Some(Kept::F32(e))) => {
                 Tensor::from_vec(geglu_bwd::<f32>(slice(xs, xl)?, slice(gs, gl)?, Some(&e), h), shape, &dev)?
             }
-            (DType::F64, Some(Erf1::F64(e))) => {
+            (DType::F64, Some(Kept::F64(e))) => {
                 Tensor::from_vec(geglu_bwd::<f64>(slice(xs, xl)?, slice(gs, gl)?, Some(&e), h), shape, &dev)?
             }
             (DType::F32, _) => {
@@ -868,8 +872,7 @@ impl CustomOp1 for Geglu {
 
 /// `a * gelu(g)` of the two halves of the last dimension (erf GELU, as torch's default).
 pub fn geglu(x: &Tensor) -> Result<Tensor> {
-    let saved = x.track_op().then(|| std::sync::Arc::new(std::sync::Mutex::new(None)));
-    x.contiguous()?.apply_op1(Geglu { saved })
+    x.contiguous()?.apply_op1(Geglu { saved: saved_if_tracked(&[x]) })
 }
 
 // ---------------------------------------------------------------- leaky ReLU
