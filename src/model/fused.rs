@@ -669,15 +669,14 @@ fn geglu_fwd<T: Real>(x: &[T], h: usize, keep: bool) -> (Vec<T>, Option<Vec<T>>)
     let run = |((yc, ec), xc): ((&mut [T], &mut [T]), &[T])| geglu_fwd_rows_best(xc, yc, ec, h);
     // chunks of ROWS_PER_TASK rows of x (2h) and y (h)
     let (cx, cy) = (2 * h * ROWS_PER_TASK, h * ROWS_PER_TASK);
-    let ce = if keep { cy } else { 0 };
     if x.len() >= PAR_MIN && rayon::current_num_threads() > 1 {
         if keep {
-            y.par_chunks_mut(cy).zip(e.par_chunks_mut(ce)).zip(x.par_chunks(cx)).for_each(run);
+            y.par_chunks_mut(cy).zip(e.par_chunks_mut(cy)).zip(x.par_chunks(cx)).for_each(run);
         } else {
             y.par_chunks_mut(cy).zip(x.par_chunks(cx)).for_each(|(yc, xc)| geglu_fwd_rows_best(xc, yc, &mut [], h));
         }
     } else if keep {
-        y.chunks_mut(cy).zip(e.chunks_mut(ce)).zip(x.chunks(cx)).for_each(run);
+        y.chunks_mut(cy).zip(e.chunks_mut(cy)).zip(x.chunks(cx)).for_each(run);
     } else {
         y.chunks_mut(cy).zip(x.chunks(cx)).for_each(|(yc, xc)| geglu_fwd_rows_best(xc, yc, &mut [], h));
     }
