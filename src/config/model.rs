@@ -45,6 +45,25 @@ pub struct ModelConfig {
     /// means 0, what checkpoints written before the option existed were trained with.
     #[serde(default)]
     pub voxel_skip: usize,
+    /// Features of a sparse 3-D convolution over the voxel grid that join each voxel's own 10
+    /// channels at the input of the voxel skip (0 = none; needs `voxel_skip`): from the colour
+    /// and occupancy of the `voxel_conv_size^3` voxels around it, with a leaky ReLU
+    /// (`model::vconv`). PerAct's final convolutions at full resolution give each voxel's logit
+    /// this neighbourhood, translated with the scene. Absent means 0, what checkpoints written
+    /// before the option existed were trained with.
+    #[serde(default)]
+    pub voxel_conv: usize,
+    /// Side of that convolution's kernel in voxels (3 or 5; absent means 3).
+    #[serde(default = "default_voxel_conv_size")]
+    pub voxel_conv_size: usize,
+    /// With `local_head` and `voxel_conv`: the rotation, gripper and collision heads also read
+    /// the convolution's features of the `local_window^3` voxels centred on the translation
+    /// target (0 = none; odd), concatenated in a fixed order, zero outside the grid. A window that
+    /// moves with the target is the local, orientation-bearing evidence a grasp's yaw depends on
+    /// (the edge of a handle, a knife's long axis), which pooled or token-level features blur.
+    /// Absent means 0, what checkpoints written before the option existed were trained with.
+    #[serde(default)]
+    pub local_window: usize,
     /// The rotation, gripper and collision heads also read the decoded features of the token that
     /// holds the translation target: the demonstrated voxel in training, the translation argmax at
     /// inference (RVT and Act3D predict rotation at the chosen location this way; PerAct reads
@@ -88,6 +107,10 @@ pub struct ModelConfig {
     /// the option existed were trained with.
     #[serde(default)]
     pub c2f_extent: f64,
+}
+
+fn default_voxel_conv_size() -> usize {
+    3
 }
 
 fn default_trans_up() -> usize {
@@ -168,6 +191,24 @@ impl ModelConfig {
         let widths = crate::model::fused::SKIP_WIDTHS;
         if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
             return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));
+        }
+        check_range(src, "voxel_conv", self.voxel_conv, 0, 64)?;
+        if self.voxel_conv > 0 && self.voxel_skip == 0 {
+            return Err(src.invalid(
+                "voxel_conv",
+                self.voxel_conv,
+                "0 without voxel_skip (its features feed the skip)",
+            ));
+        }
+        check_range(src, "local_window", self.local_window, 0, 9)?;
+        if self.local_window > 0 && (self.local_window % 2 == 0 || !self.local_head || self.voxel_conv == 0) {
+            return Err(src.invalid("local_window", self.local_window, "0, or odd with local_head and voxel_conv"));
+        }
+        if self.local_window > 0 && self.trans_up != 1 {
+            return Err(src.invalid("local_window", self.local_window, "0 with trans_up = 2"));
+        }
+        if self.voxel_conv_size != 3 && self.voxel_conv_size != 5 {
+            return Err(src.invalid("voxel_conv_size", self.voxel_conv_size, "3 or 5"));
         }
         Ok(())
     }

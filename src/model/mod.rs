@@ -8,3 +8,4 @@ pub mod layers;
 pub mod perceiver;
 pub mod policy;
 pub mod sep;
+pub mod vconv;

@@ -296,6 +296,9 @@ pub struct PerceiverIO {
     /// PerAct's `d0` skip (`voxel_skip` channels): each voxel's own features, weighed into its
     /// translation logit by a gate from its token's decoded features.
     skip: Option<(Linear, Linear)>,
+    /// `voxel_conv`: the sparse convolution's `[w | b]` (`model::vconv`), whose features join each
+    /// voxel's channels at the skip's input.
+    vconv: Option<Linear>,
     /// `token_conv`: the reduction, the mixing layer over the 27 neighbours, and the gather
     /// index into the zero-padded token rows (`[t * 27]`, `t` = the zero row).
     conv: Option<(Linear, Linear, Tensor)>,
@@ -345,7 +348,11 @@ impl PerceiverIO {
         let cross =
             Block::new(cfg.latent_dim, Some(td), cfg.cross_heads, cfg.dim_head, cfg.ff_mult, vb.pp("cross_attn"))?;
         // max pools over the token features and the latents, and with `local_head` the target token's features
-        let pooled_dim = td + td / 2 + cfg.latent_dim + if cfg.local_head { td + td / 2 } else { 0 };
+        let pooled_dim = td
+            + td / 2
+            + cfg.latent_dim
+            + if cfg.local_head { td + td / 2 } else { 0 }
+            + cfg.local_window.pow(3) * cfg.voxel_conv;
         Ok(PerceiverIO {
             cfg: cfg.clone(),
             patch: linear(p * p * p * CHANNELS, td / 2, vb.pp("patch"))?,
@@ -366,7 +373,14 @@ impl PerceiverIO {
             trans: linear(td + td / 2, (p * cfg.trans_up).pow(3), vb.pp("trans"))?,
             skip: match cfg.voxel_skip {
                 0 => None,
-                k => Some((linear(CHANNELS, k, vb.pp("skip.voxel"))?, linear(td + td / 2, k, vb.pp("skip.gate"))?)),
+                k => Some((
+                    linear(CHANNELS + cfg.voxel_conv, k, vb.pp("skip.voxel"))?,
+                    linear(td + td / 2, k, vb.pp("skip.gate"))?,
+                )),
+            },
+            vconv: match cfg.voxel_conv {
+                0 => None,
+                m => Some(linear(super::vconv::conv_inputs(cfg.voxel_conv_size), m, vb.pp("skip.conv"))?),
             },
             conv: match cfg.token_conv {
                 0 => None,
@@ -488,12 +502,25 @@ impl PerceiverIO {
             u = (&u + lrelu(&mix.forward(&nb)?)?)?;
         }
         let mut logits = self.trans.forward(&u)?;
+        // `voxel_conv`: each voxel's features from its neighbourhood, [b t, p^3, m] in patch order
+        let vfeat = match &self.vconv {
+            Some(conv) => {
+                let cb = conv.bias().ok_or_else(|| candle_core::Error::Msg("skip.conv has no bias".into()))?;
+                let cwb = Tensor::cat(&[conv.weight(), &cb.unsqueeze(1)?], 1)?;
+                Some(lrelu(&super::vconv::voxel_conv(voxels, &cwb, p, c.voxel_conv_size)?)?)
+            }
+            None => None,
+        };
         if let Some((voxel, gate)) = &self.skip {
             // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`fused::voxel_skip`)
             let bias = voxel.bias().ok_or_else(|| candle_core::Error::Msg("skip.voxel has no bias".into()))?;
             let wb = Tensor::cat(&[voxel.weight(), &bias.unsqueeze(1)?], 1)?;
             let g = gate.forward(&u)?.reshape((b * t, c.voxel_skip))?;
-            let x = patches.reshape((b * t, p * p * p, f))?;
+            let mut x = patches.reshape((b * t, p * p * p, f))?;
+            if let Some(h) = &vfeat {
+                // each voxel's neighbourhood features join its own channels
+                x = Tensor::cat(&[&x, h], 2)?;
+            }
             let s = super::fused::voxel_skip(&x, &wb, &g, LRELU)?;
             let s = match c.trans_up {
                 1 => s.reshape((b, t, p * p * p))?,
@@ -534,6 +561,9 @@ impl PerceiverIO {
                 .collect::<Result<Vec<u32>>>()?;
             let idx = Tensor::from_vec(rows, b, u.device())?;
             feats.push(u.reshape((b * t, u.dim(2)?))?.index_select(&idx, 0)?);
+            if let Some(h) = vfeat.as_ref().filter(|_| c.local_window > 0) {
+                feats.push(window(h, &flat, n, c.patch, c.local_window)?);
+            }
         }
         let pooled = self.pooled_norm.forward(&Tensor::cat(&feats, D::Minus1)?)?;
         let out = self.pooled_out.forward(&lrelu(&self.pooled_hidden.forward(&pooled)?)?)?;
@@ -545,6 +575,41 @@ impl PerceiverIO {
             collision: out.narrow(1, r + 2, 2)?,
         })
     }
+}
+
+/// `local_window`: the features (`h [b t, p^3, m]`, patch order) of the `w^3` voxels centred on
+/// each sample's voxel `at` (flat C-order index into the `n^3` grid), `[b, w^3 m]` in C order
+/// over the offsets, zero outside the grid.
+fn window(h: &Tensor, at: &[u32], n: usize, p: usize, w: usize) -> Result<Tensor> {
+    let m = h.dim(2)?;
+    let b = at.len();
+    let n3 = n * n * n;
+    let q = n / p;
+    let r = (w / 2) as isize;
+    let mut rows = Vec::with_capacity(b * w.pow(3));
+    for (i, &v) in at.iter().enumerate() {
+        let v = v as usize;
+        let (x, y, z) = ((v / (n * n)) as isize, (v / n % n) as isize, (v % n) as isize);
+        for dx in -r..=r {
+            for dy in -r..=r {
+                for dz in -r..=r {
+                    let (a, bb, c) = (x + dx, y + dy, z + dz);
+                    let inside = [a, bb, c].iter().all(|k| (0..n as isize).contains(k));
+                    rows.push(if inside {
+                        let (a, bb, c) = (a as usize, bb as usize, c as usize);
+                        let token = ((a / p) * q + bb / p) * q + c / p;
+                        (i * n3 + token * p * p * p + ((a % p) * p + bb % p) * p + c % p) as u32
+                    } else {
+                        (b * n3) as u32
+                    });
+                }
+            }
+        }
+    }
+    let flat = h.reshape((b * n3, m))?;
+    let padded = Tensor::cat(&[&flat, &Tensor::zeros((1, m), h.dtype(), h.device())?], 0)?;
+    let idx = Tensor::from_vec(rows, b * w.pow(3), h.device())?;
+    padded.index_select(&idx, 0)?.reshape((b, w.pow(3) * m))
 }
 
 /// The Gaussian target of one demonstrated cell `v` on an `n^3` grid: `(cell, weight)` for the
@@ -829,6 +894,95 @@ mod tests {
         let own = (after[idx] - before[idx]).abs();
         let others = (0..before.len()).filter(|&j| j != idx).map(|j| (after[j] - before[j]).abs()).fold(0.0, f64::max);
         assert!(own > 1e-6 && others == 0.0, "own logit moved {own}, another {others}");
+    }
+
+    /// `voxel_conv`: the gradients through the sparse convolution into the skip are right, and
+    /// (patch embedding zeroed) a voxel's colour moves the logits of its 3x3x3 neighbourhood and
+    /// of no voxel further away.
+    #[test]
+    fn voxel_conv_gradients_are_right_and_reach_the_neighbours_only() {
+        let dev = Device::Cpu;
+        let cfg = ModelConfig { voxel_conv: 4, ..ModelConfig::tiny() };
+        let map = VarMap::new();
+        let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+        assert!(map.data().lock().unwrap().contains_key("skip.conv.weight"));
+        let (v, p, l, t) = batch(&cfg, 2, &dev);
+        let (v, p, l) =
+            (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        let loss_of = |m: &PerceiverIO| q_loss_parts(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap()[0].clone();
+        let checked = check_grads(&map, &|| loss_of(&m), &|n: &str| n.starts_with("skip."), 6, false);
+        assert!(checked >= 30, "{checked} entries checked");
+        let patch = map.data().lock().unwrap().get("patch.weight").unwrap().clone();
+        patch.set(&patch.as_tensor().zeros_like().unwrap()).unwrap();
+        let n = cfg.grid;
+        let (x0, y0, z0) = (4, 5, 6);
+        let idx = (x0 * n + y0) * n + z0;
+        let logits = |v: &Tensor| -> Vec<f64> {
+            m.forward(v, &p, &l, None).unwrap().translation.get(0).unwrap().to_vec1().unwrap()
+        };
+        let before = logits(&v);
+        let mut flat: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
+        flat[3 * n * n * n + idx] += 3.0; // red only: the voxel's own skip channels move too
+        let after = logits(&Tensor::from_vec(flat, v.shape(), &dev).unwrap());
+        let mut moved = 0;
+        for j in 0..before.len() {
+            let (x, y, z) = (j / (n * n), j / n % n, j % n);
+            let near = x.abs_diff(x0) <= 1 && y.abs_diff(y0) <= 1 && z.abs_diff(z0) <= 1;
+            let d = (after[j] - before[j]).abs();
+            assert!(near || d == 0.0, "voxel ({x}, {y}, {z}) moved by {d}");
+            moved += (near && d > 1e-9) as usize;
+        }
+        assert!(moved >= 20, "{moved} of the 27 neighbours moved");
+    }
+
+    /// `local_window`: the window holds the convolution's features of the voxels around the
+    /// given one, in C order over the offsets, zero outside the grid; the rotation loss's gradient
+    /// through it (and the convolution) is right.
+    #[test]
+    fn local_window_reads_the_features_around_the_target() {
+        let dev = Device::Cpu;
+        let (n, p, m): (usize, usize, usize) = (8, 4, 3);
+        let h = Tensor::randn(0f64, 1.0, (2 * (n / p).pow(3), p.pow(3), m), &dev).unwrap();
+        let hv: Vec<f64> = h.flatten_all().unwrap().to_vec1().unwrap();
+        let at = [7 * n * n + 3, (2 * n + 5) * n + 6];
+        let got: Vec<Vec<f64>> = window(&h, &at.map(|a| a as u32), n, p, 3).unwrap().to_vec2().unwrap();
+        assert_eq!(got[0].len(), 27 * m);
+        let row = |x: usize, y: usize, z: usize| ((x / p) * 2 + y / p) * 2 + z / p;
+        for (i, &a) in at.iter().enumerate() {
+            let (x, y, z) = (a / (n * n), a / n % n, a % n);
+            let mut o = 0;
+            for dx in -1i64..=1 {
+                for dy in -1i64..=1 {
+                    for dz in -1i64..=1 {
+                        let c = [x as i64 + dx, y as i64 + dy, z as i64 + dz];
+                        for f in 0..m {
+                            let want = if c.iter().all(|k| (0..n as i64).contains(k)) {
+                                let (cx, cy, cz) = (c[0] as usize, c[1] as usize, c[2] as usize);
+                                let r = row(cx, cy, cz) * p.pow(3) + ((cx % p) * p + cy % p) * p + cz % p;
+                                hv[(i * n * n * n + r) * m + f]
+                            } else {
+                                0.0
+                            };
+                            assert_eq!(got[i][o * m + f], want, "sample {i} offset {o}");
+                        }
+                        o += 1;
+                    }
+                }
+            }
+        }
+        let cfg = ModelConfig { voxel_conv: 4, local_head: true, local_window: 3, ..ModelConfig::tiny() };
+        let map = VarMap::new();
+        let model = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+        let (v, pr, l, t) = batch(&cfg, 2, &dev);
+        let (v, pr, l) =
+            (v.to_dtype(DType::F64).unwrap(), pr.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
+        let loss_of = || {
+            let out = model.forward_at(&v, &pr, &l, None, Some(&t.voxel)).unwrap();
+            q_loss_parts(&out, &t).unwrap()[1].clone()
+        };
+        let keep = |name: &str| name.starts_with("skip.conv") || name == "pooled.hidden.weight";
+        let checked = check_grads(&map, &loss_of, &keep, 8, false);
+        assert!(checked >= 16, "{checked} entries checked");
     }
 
     /// `trans_up = 2`: the translation names cells of a (2 grid)^3 grid, and through the voxel
