@@ -126,7 +126,11 @@ pub fn run(a: TrainArgs) -> Result<i32> {
 fn record_missing(setting: &Setting, data: &std::path::Path, threads: usize) -> Result<()> {
     let mut by_suite: std::collections::BTreeMap<&'static str, Vec<String>> = Default::default();
     for sk in setting.skills_in_order() {
-        if crate::train::data::episode_files(data, &sk, setting.episodes).is_err() {
+        // too few files, or a first file this build does not read (another format version:
+        // `demos` records over every file that does not read back)
+        let ok = crate::train::data::episode_files(data, &sk, setting.episodes)
+            .is_ok_and(|files| files.first().is_some_and(|f| crate::data::Episode::read(f).is_ok()));
+        if !ok {
             by_suite.entry(crate::sim::tasks::lookup(&sk)?.suite.name()).or_default().push(sk);
         }
     }

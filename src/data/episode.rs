@@ -15,7 +15,10 @@ use safetensors::tensor::{Dtype, TensorView};
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-pub const FORMAT_VERSION: &str = "nbagent-episode-1";
+/// The layout of a file and the experts that recorded it: 2 since pick_up_cup, open_wine_bottle
+/// and put_knife_on_chopping_board choose their grasps from what the camera sees (their modules
+/// say how), so files of version 1 hold demonstrations this build's experts would not give.
+pub const FORMAT_VERSION: &str = "nbagent-episode-2";
 /// PerAct's `demo_augmentation_every_n = 10` counts RLBench observations, recorded at 20 Hz;
 /// our physics runs at 120 Hz, so training pairs also start every 60 physics steps (0.5 s).
 pub const START_EVERY: usize = 60;

@@ -396,6 +396,45 @@ mod tests {
         }
     }
 
+    /// A demonstration must follow from what the camera sees: the round cup and cap get one
+    /// grasp yaw in every scene (the cup's on its camera side, +x), and the half-turn-symmetric
+    /// knife block a yaw taken modulo half a turn (format `nbagent-episode-2`).
+    #[test]
+    fn experts_choose_what_the_scene_shows() {
+        let cfg = SimConfig::default_preset();
+        let first = |name: &str, seed: u64| {
+            let spec = lookup(name).unwrap();
+            let ep = spec.episode(&cfg, seed, seed as usize % spec.variations).unwrap();
+            (ep.task.expert(&ep.world)[0], ep)
+        };
+        for name in ["pick_up_cup", "open_wine_bottle"] {
+            let yaws: Vec<f32> = (0..6).map(|s| common::yaw_of(first(name, s).0.rotation)).collect();
+            assert!(yaws.iter().all(|y| (y - yaws[0]).abs() < 1e-5), "{name}: grasp yaws {yaws:?}");
+        }
+        for seed in 0..6 {
+            let (a, ep) = first("pick_up_cup", seed);
+            let cup = ep.world.body_pose(ep.world.graspable[0]).translation;
+            assert!(a.position.x > cup.x + 0.02, "seed {seed}: the grasp is not on the camera side of the cup");
+        }
+        // top_down(y) has yaw_of = y + pi, and the grasp is top_down(knife yaw + pi / 2): the
+        // knife yaw it was taken for must lie in [-pi/2, pi/2), where half the seeds' blocks
+        // (drawn in +-pi) do not
+        let pi = std::f32::consts::PI;
+        let knife_yaws: Vec<f32> = (0..16)
+            .map(|s| {
+                let g = common::yaw_of(first("put_knife_on_chopping_board", s).0.rotation) - 1.5 * pi;
+                (g + pi).rem_euclid(2.0 * pi) - pi
+            })
+            .collect();
+        assert!(knife_yaws.iter().all(|y| y.abs() <= pi / 2.0 + 1e-4), "knife yaws {knife_yaws:?}");
+        assert!(knife_yaws.iter().any(|y| y.abs() > 0.3), "the block's yaw varies: {knife_yaws:?}");
+        let h = put_knife::half_turn_yaw;
+        for y in [-3.0f32, -1.6, -0.4, 0.0, 1.2, 1.5, 2.9] {
+            assert!((-std::f32::consts::FRAC_PI_2..std::f32::consts::FRAC_PI_2).contains(&h(y)), "{y}");
+            assert!((h(y) - h(y + std::f32::consts::PI)).abs() < 1e-5, "{y} and half a turn on");
+        }
+    }
+
     #[test]
     fn episodes_follow_the_seed() {
         let cfg = SimConfig::default_preset();

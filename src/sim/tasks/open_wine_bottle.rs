@@ -7,13 +7,16 @@
 //! friction turns it; our gripper holds only graspables, so the cap is registered. The bottle is
 //! fixed (RLBench: free) and the cap is 5 cm tall (RLBench: ~3 cm), so that a target quantised to
 //! a 32^3 grid still twists the cap (see `tests/sim.rs`, quantised experts).
+//!
+//! The expert grasps the round cap at one fixed yaw, so the twist's end (that yaw + 175 degrees)
+//! is fixed too. Until format `nbagent-episode-2` the yaw was drawn at random for each episode,
+//! which no observation shows (README, "What the demonstrations must show").
 
 use super::common::{place_base, top_down};
 use super::Task;
 use crate::sim::executor::KeyframeAction;
 use crate::sim::world::World;
 use crate::sim::{Pose, Rotation, Vector};
-use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 use rapier3d::prelude::*;
 
@@ -35,8 +38,10 @@ pub struct OpenWineBottle {
     cap: RigidBodyHandle,
     joint: Option<MultibodyJointHandle>,
     detector: ColliderHandle,
-    yaw: f32,
 }
+
+/// The grasp's yaw (fingers closing along world y).
+const GRASP_YAW: f32 = 0.0;
 
 fn upright(h: f32, r: f32, z: f32) -> ColliderBuilder {
     ColliderBuilder::cylinder(h / 2.0, r)
@@ -46,7 +51,6 @@ fn upright(h: f32, r: f32, z: f32) -> ColliderBuilder {
 
 pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<dyn Task> {
     let base = place_base(rng, (0.0, 0.35), (-0.25, 0.25), 0.0);
-    let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
     // fixed (standing in a holder): with a free bottle, twisting a cap held off its axis by a
     // quantised target turns the whole bottle on the table rather than the cap on the bottle
     let bottle = world.add_body(RigidBodyBuilder::fixed().pose(base));
@@ -73,12 +77,11 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     let joint = world.physics.insert_multibody_joint(bottle, cap, joint);
     // the detector rides on the bottle: knocking the bottle over does not uncap it
     let detector = world.add_sensor(bottle, "wine_bottle/cap_detector", upright(0.05, 0.03, top + 0.01));
-    Box::new(OpenWineBottle { bottle, cap, joint, detector, yaw })
+    Box::new(OpenWineBottle { bottle, cap, joint, detector })
 }
 
 impl OpenWineBottle {
-    /// The cap's turn on its joint (the multibody joint starts at 0); `yaw` only sets how the
-    /// expert's fingers meet the round cap.
+    /// The cap's turn on its joint (the multibody joint starts at 0).
     fn turn(&self, world: &World) -> f32 {
         super::common::revolute_angle(world, self.bottle, self.cap, Vector::Z)
     }
@@ -111,7 +114,7 @@ impl Task for OpenWineBottle {
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let c = world.body_pose(self.cap);
         let p = c.translation + Vector::new(0.0, 0.0, CAP_H - 0.005 - GRIP_BELOW_TOP);
-        let rot = top_down(self.yaw);
+        let rot = top_down(GRASP_YAW);
         let twisted = Rotation::from_rotation_z(175.0f32.to_radians()) * rot;
         vec![
             // the planner lifts over the neck on its own: no separate pre-grasp pose

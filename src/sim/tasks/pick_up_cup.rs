@@ -1,6 +1,12 @@
 //! pick_up_cup (Kitchen 5): two cups, the target in the variation's colour and a distractor in
 //! another; success when the target is grasped and out of the `success` volume left at its
 //! starting place (RLBench). Variations: RLBench's 20 colours.
+//!
+//! The expert's rim grasp takes the side of the cup that faces the front camera (+x). The cup is
+//! round, so any side would do; until format `nbagent-episode-2` the side (and the grasp's yaw)
+//! was drawn at random for each episode, a choice no observation shows, which left the policy
+//! 20 demonstrations that disagree on the target for the same-looking scene (README, "What the
+//! demonstrations must show").
 
 use super::common::{fill, grasp_height, place_base, rgb8, sample_apart, top_down, COLORS};
 use super::Task;
@@ -20,8 +26,11 @@ pub struct PickUpCup {
     cup: RigidBodyHandle,
     sensor: ColliderHandle,
     color: &'static str,
-    yaw: f32,
 }
+
+/// The grasp's yaw: the rim point `R_z(yaw) y` from the cup's centre is the one facing the front
+/// camera, `+x` (`configs/sim.toml`: the camera is at x = 1.35 m, looking back at the table).
+const GRASP_YAW: f32 = -std::f32::consts::FRAC_PI_2;
 
 /// A cup: an open-topped cylinder made of a base and a ring of wall slabs.
 fn add_cup(world: &mut World, name: &str, pos: Vector, color: [u8; 3]) -> RigidBodyHandle {
@@ -76,8 +85,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, variation: usize) -> Box<d
             .rotation(Vector::new(std::f32::consts::FRAC_PI_2, 0.0, 0.0))
             .translation(Vector::new(0.0, 0.0, 0.05)),
     );
-    let yaw = rng.random_range(-std::f32::consts::PI..std::f32::consts::PI);
-    Box::new(PickUpCup { cup, sensor, color: name, yaw })
+    Box::new(PickUpCup { cup, sensor, color: name })
 }
 
 impl Task for PickUpCup {
@@ -96,10 +104,10 @@ impl Task for PickUpCup {
         // 32^3 grid's target
         let c = world.body_pose(self.cup).translation;
         let inner = MAX_OPENING + FINGER_HALF[1];
-        let rim = Rotation::from_rotation_z(self.yaw) * Vector::Y * inner;
+        let rim = Rotation::from_rotation_z(GRASP_YAW) * Vector::Y * inner;
         let p = c + rim;
         let z = grasp_height(c.z + CUP_H, c.z);
-        let rot = top_down(self.yaw);
+        let rot = top_down(GRASP_YAW);
         vec![
             KeyframeAction::new(Vector::new(p.x, p.y, z + 0.1), rot, true, false),
             KeyframeAction::new(Vector::new(p.x, p.y, z), rot, false, false),

@@ -1,6 +1,13 @@
 //! put_knife_on_chopping_board (Kitchen 8): slide the knife out of its block and put it down on
 //! the chopping board. Success: RLBench's ordered condition set [knife detected over the board,
 //! then nothing grasped]. The block's place is sampled on the table.
+//!
+//! The block, its slot and the standing knife look the same turned by half a turn, so the
+//! expert takes the knife's yaw modulo 180 degrees, in [-90, 90): the grasp and the way the knife
+//! is laid on the board follow what the camera sees. Until format `nbagent-episode-2` they
+//! followed the knife's full yaw (the block's, drawn in +-180 degrees), which made two
+//! same-looking scenes' demonstrations half a turn apart (README, "What the demonstrations must
+//! show").
 
 use super::common::{at, place_base, sample_apart, top_down, yaw_of, OrderedConditions};
 use super::Task;
@@ -26,6 +33,12 @@ const BLOCK_TOP: f32 = 0.12;
 const BOARD: [f32; 3] = [0.09, 0.13, 0.01];
 /// Where the expert holds the handle, below its top.
 const GRIP_BELOW_TOP: f32 = 0.02;
+
+/// A yaw of a half-turn-symmetric object as the camera sees it: `yaw` modulo pi, in [-pi/2, pi/2).
+pub fn half_turn_yaw(yaw: f32) -> f32 {
+    let pi = std::f32::consts::PI;
+    (yaw + pi / 2.0).rem_euclid(pi) - pi / 2.0
+}
 
 pub struct PutKnife {
     knife: RigidBodyHandle,
@@ -111,7 +124,7 @@ impl Task for PutKnife {
         let grip_along = 2.0 * BLADE[2] + 2.0 * HANDLE[2] - GRIP_BELOW_TOP;
         let handle_mid = k.transform_point(Vector::new(0.0, 0.0, grip_along));
         // fingers across the knife's thickness (its local x)
-        let rot = top_down(yaw_of(k.rotation) + std::f32::consts::FRAC_PI_2);
+        let rot = top_down(half_turn_yaw(yaw_of(k.rotation)) + std::f32::consts::FRAC_PI_2);
         let lift = Vector::new(0.0, 0.0, 0.17);
         // over the board: turn 90 degrees about the gripper's x, so the knife lies flat along
         // the approach axis, with the fingers closing vertically
