@@ -20,9 +20,9 @@ fn train_step(c: &mut Criterion) {
     nbagent::util::tune_allocator();
     let shipped = load_model("cpu").expect("cpu model");
     // `cpu_default_*` is the peer's architecture exactly, which has no per-voxel skip; the shipped
-    // preset adds one (`voxel_skip = 16`), timed as `cpu_shipped_*`.
-    let mut peer = shipped.clone();
-    peer.voxel_skip = 0;
+    // preset adds one with its convolution and the local heads, timed as `cpu_shipped_*` (on the
+    // synthetic grid every voxel is occupied, the sparse convolution's worst case)
+    let peer = shipped.peer();
     let mut g = c.benchmark_group("train_step");
     g.sample_size(20);
     for (name, cfg) in [("cpu_default", &peer), ("cpu_shipped", &shipped)] {

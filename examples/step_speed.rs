@@ -15,7 +15,7 @@ fn main() {
     let skip: usize = args.get(3).map(|s| s.parse().unwrap()).unwrap_or(0);
     nbagent::util::set_compute_threads(1);
     nbagent::util::tune_allocator();
-    let mut cfg = load_model("cpu").unwrap();
+    let mut cfg = load_model("cpu").unwrap().peer();
     cfg.voxel_skip = skip;
     let policy = Policy::new(&cfg, false, 0).unwrap();
     let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).unwrap();

@@ -137,6 +137,13 @@ impl ModelConfig {
         Ok(cfg)
     }
 
+    /// This config as the PyTorch speed peer has it (`tools/peer_perceiver.py`, README
+    /// "Benchmarks"): PerAct's network without the per-voxel skip, its convolution and the local
+    /// heads.
+    pub fn peer(&self) -> ModelConfig {
+        ModelConfig { voxel_skip: 0, voxel_conv: 0, local_head: false, local_window: 0, ..self.clone() }
+    }
+
     /// Cells a side of the translation output (`grid * trans_up`): the grid actions are named on.
     pub fn action_grid(&self) -> usize {
         self.grid * self.trans_up
@@ -233,8 +240,35 @@ mod tests {
         assert_eq!(with("16").unwrap().voxel_skip, 16);
         let err = with("12").unwrap_err().to_string();
         assert!(err.contains("voxel_skip") && err.contains("12"), "{err}");
-        let old: String = cpu.lines().filter(|l| !l.starts_with("voxel_skip")).collect::<Vec<_>>().join("\n");
-        assert_eq!(ModelConfig::from_toml(&old, Path::new("old.toml")).unwrap().voxel_skip, 0);
+        // a config from before the skip and the keys that build on it
+        let old: String = cpu
+            .lines()
+            .filter(|l| !["voxel_skip", "voxel_conv", "local_"].iter().any(|k| l.starts_with(k)))
+            .collect::<Vec<_>>()
+            .join("\n");
+        let o = ModelConfig::from_toml(&old, Path::new("old.toml")).unwrap();
+        assert_eq!((o.voxel_skip, o.voxel_conv, o.voxel_conv_size, o.local_head, o.local_window), (0, 0, 3, false, 0));
+        // the convolution feeds the skip, the window reads the convolution: each names its key
+        let shipped = ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap();
+        assert_eq!((shipped.voxel_conv, shipped.local_window), (16, 5));
+        let keyed = |k: &str, v: &str| {
+            let text: String = cpu
+                .lines()
+                .map(|l| if l.starts_with(&format!("{k} ")) { format!("{k} = {v}") } else { l.to_string() })
+                .collect::<Vec<_>>()
+                .join("\n");
+            ModelConfig::from_toml(&text, Path::new("m.toml")).map_err(|e| e.to_string())
+        };
+        for (k, v) in [("voxel_skip", "0"), ("local_window", "4"), ("local_head", "false"), ("voxel_conv_size", "4")] {
+            let err = keyed(k, v).unwrap_err();
+            let named = if k == "voxel_skip" || k == "local_head" {
+                err.contains("voxel_conv") || err.contains("local_window")
+            } else {
+                err.contains(k)
+            };
+            assert!(named, "{k} = {v}: {err}");
+        }
+        assert_eq!(keyed("voxel_conv_size", "5").unwrap().voxel_conv_size, 5);
         // the Gaussian translation target: absent is one-hot, out of range is an error naming it
         assert_eq!(ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap().trans_sigma, 0.0);
         let sigma = |v: &str| ModelConfig::from_toml(&format!("{cpu}\ntrans_sigma = {v}\n"), Path::new("m.toml"));

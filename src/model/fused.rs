@@ -962,6 +962,9 @@ pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
 /// 8 MB each way; here nothing of size R x P x k is stored (the backward recomputes it).
 struct VoxelSkip {
     slope: f64,
+    /// The backward's `dx` covers the channels from this one on (the others are zero): the
+    /// voxels' own channels are data, the features after them (`voxel_conv`) are trained.
+    dx_from: usize,
 }
 
 /// Rows (tokens) per chunk of the backward's weight-gradient sum: partial sums per chunk are
@@ -1033,6 +1036,7 @@ fn skip_bwd_rows<T: Real, const K: usize>(
     dwt: &mut [T],
     d: &SkipDims,
     slope: T,
+    dx_from: usize,
 ) {
     let SkipDims { p, f, .. } = *d;
     for (r, dgr) in dg.chunks_mut(K).enumerate() {
@@ -1052,7 +1056,7 @@ fn skip_bwd_rows<T: Real, const K: usize>(
             }
             if let Some(dx) = dx.as_deref_mut() {
                 let dxv = &mut dx[at * f..(at + 1) * f];
-                for (dxc, w) in dxv.iter_mut().zip(wt.chunks_exact(K)) {
+                for (dxc, w) in dxv.iter_mut().zip(wt.chunks_exact(K)).skip(dx_from) {
                     *dxc = sum8(K, |j| dh[j] * w[j]);
                 }
             }
@@ -1072,7 +1076,11 @@ fn skip_bwd_rows<T: Real, const K: usize>(
 /// Whether the chunk can take [`skip16`]: f32, 16 features over the voxel grid's channels, and
 /// a CPU with AVX-512F.
 fn use_skip16<T: Real>(d: &SkipDims) -> bool {
-    cfg!(target_arch = "x86_64") && T::DTYPE == candle_core::DType::F32 && d.k == 16 && d.f == CHANNELS && has_avx512()
+    cfg!(target_arch = "x86_64")
+        && T::DTYPE == candle_core::DType::F32
+        && d.k == 16
+        && (d.f == CHANNELS || d.f == CHANNELS + 16)
+        && has_avx512()
 }
 
 /// `x` as f32; only for `T::DTYPE == F32`.
@@ -1086,7 +1094,8 @@ unsafe fn as_f32_mut<T: Real>(x: &mut [T]) -> &mut [f32] {
     unsafe { std::slice::from_raw_parts_mut(x.as_mut_ptr() as *mut f32, x.len()) }
 }
 
-/// The shipped voxel skip (16 features over the 10 voxel channels, f32) in AVX-512 intrinsics:
+/// The shipped voxel skip (16 features over the 10 voxel channels, or over those and the 16 of
+/// `voxel_conv`; f32) in AVX-512 intrinsics:
 /// one register is one voxel's 16 features. The compiler's own vectorisation of
 /// [`skip_fwd_rows`] / [`skip_bwd_rows`] used 4-wide registers at best. Every lane does
 /// the scalar kernels' operations in their order (a multiply, then an add: no FMA), and the sum
@@ -1094,12 +1103,10 @@ unsafe fn as_f32_mut<T: Real>(x: &mut [T]) -> &mut [f32] {
 /// `fused::tests::skip16_matches_the_scalar_kernels`).
 #[cfg(target_arch = "x86_64")]
 mod skip16 {
-    use super::CHANNELS;
     use std::arch::x86_64::*;
-    const F: usize = CHANNELS;
 
     #[inline(always)]
-    unsafe fn weights(wt: &[f32]) -> ([__m512; F], __m512) {
+    unsafe fn weights<const F: usize>(wt: &[f32]) -> ([__m512; F], __m512) {
         assert!(wt.len() >= (F + 1) * 16);
         let mut w = [_mm512_setzero_ps(); F];
         for (c, wc) in w.iter_mut().enumerate() {
@@ -1110,7 +1117,7 @@ mod skip16 {
 
     /// `h = b + sum_c w[c] x[c]`, added in channel order.
     #[inline(always)]
-    unsafe fn pre(w: &[__m512; F], b: __m512, xv: &[f32]) -> __m512 {
+    unsafe fn pre<const F: usize>(w: &[__m512; F], b: __m512, xv: &[f32]) -> __m512 {
         let mut h = b;
         for c in 0..F {
             h = _mm512_add_ps(h, _mm512_mul_ps(w[c], _mm512_set1_ps(xv[c])));
@@ -1133,8 +1140,8 @@ mod skip16 {
     }
 
     #[target_feature(enable = "avx512f,avx2,fma")]
-    pub unsafe fn fwd(x: &[f32], wt: &[f32], g: &[f32], o: &mut [f32], p: usize, slope: f32) {
-        let (w, b) = unsafe { weights(wt) };
+    pub unsafe fn fwd<const F: usize>(x: &[f32], wt: &[f32], g: &[f32], o: &mut [f32], p: usize, slope: f32) {
+        let (w, b) = unsafe { weights::<F>(wt) };
         let (zero, sl) = (_mm512_setzero_ps(), _mm512_set1_ps(slope));
         for ((orow, xr), gr) in o.chunks_exact_mut(p).zip(x.chunks_exact(p * F)).zip(g.chunks_exact(16)) {
             let gv = unsafe { _mm512_loadu_ps(gr.as_ptr()) };
@@ -1147,28 +1154,35 @@ mod skip16 {
         }
     }
 
+    /// The backward of consecutive tokens; `dx` (the voxels' features' gradient, `[rows, P, F]`)
+    /// from channel `dx_from` on when given, the channels before it left as they are.
     #[target_feature(enable = "avx512f,avx2,fma")]
     #[allow(clippy::too_many_arguments)]
-    pub unsafe fn bwd(
+    pub unsafe fn bwd<const F: usize>(
         x: &[f32],
         wt: &[f32],
         g: &[f32],
         go: &[f32],
+        mut dx: Option<(&mut [f32], usize)>,
         dg: &mut [f32],
         dwt: &mut [f32],
         p: usize,
         slope: f32,
     ) {
-        let (w, b) = unsafe { weights(wt) };
+        let (w, b) = unsafe { weights::<F>(wt) };
         let (zero, one, sl) = (_mm512_setzero_ps(), _mm512_set1_ps(1.0), _mm512_set1_ps(slope));
         let mut aw = [_mm512_setzero_ps(); F];
         let mut ab = _mm512_setzero_ps();
-        for (((dgr, gr), xr), gor) in
-            dg.chunks_exact_mut(16).zip(g.chunks_exact(16)).zip(x.chunks_exact(p * F)).zip(go.chunks_exact(p))
+        for (r, (((dgr, gr), xr), gor)) in dg
+            .chunks_exact_mut(16)
+            .zip(g.chunks_exact(16))
+            .zip(x.chunks_exact(p * F))
+            .zip(go.chunks_exact(p))
+            .enumerate()
         {
             let gvec = unsafe { _mm512_loadu_ps(gr.as_ptr()) };
             let mut adg = unsafe { _mm512_loadu_ps(dgr.as_ptr()) };
-            for (xv, &gv) in xr.chunks_exact(F).zip(gor) {
+            for (v, (xv, &gv)) in xr.chunks_exact(F).zip(gor).enumerate() {
                 let h = unsafe { pre(&w, b, xv) };
                 let pos = _mm512_cmp_ps_mask::<_CMP_GT_OQ>(h, zero);
                 let a = _mm512_mask_blend_ps(pos, _mm512_mul_ps(sl, h), h);
@@ -1176,6 +1190,12 @@ mod skip16 {
                 let gvv = _mm512_set1_ps(gv);
                 adg = _mm512_add_ps(adg, _mm512_mul_ps(gvv, a));
                 let dh = _mm512_mul_ps(_mm512_mul_ps(gvv, gvec), da);
+                if let Some((dx, from)) = dx.as_mut() {
+                    let at = (r * p + v) * F;
+                    for c in *from..F {
+                        dx[at + c] = unsafe { sum16(_mm512_mul_ps(dh, w[c])) };
+                    }
+                }
                 for c in 0..F {
                     aw[c] = _mm512_add_ps(aw[c], _mm512_mul_ps(dh, _mm512_set1_ps(xv[c])));
                 }
@@ -1242,7 +1262,14 @@ fn skip_fwd<T: Real>(x: &[T], wb: &[T], g: &[T], d: &SkipDims, slope: T) -> Vec<
         #[cfg(target_arch = "x86_64")]
         if fast {
             // SAFETY: T is f32 and the CPU has AVX-512F (`use_skip16`).
-            unsafe { skip16::fwd(as_f32(xc), as_f32(&wt), as_f32(gc), as_f32_mut(o), p, slope.to_f32().expect("f32")) };
+            let slope = slope.to_f32().expect("f32");
+            unsafe {
+                let (xc, wt, gc, o) = (as_f32(xc), as_f32(&wt), as_f32(gc), as_f32_mut(o));
+                match f {
+                    CHANNELS => skip16::fwd::<CHANNELS>(xc, wt, gc, o, p, slope),
+                    _ => skip16::fwd::<{ CHANNELS + 16 }>(xc, wt, gc, o, p, slope),
+                }
+            }
             return;
         }
         best(|| by_width!(k, skip_fwd_rows, T, xc, &wt, gc, o, d, slope))
@@ -1266,6 +1293,7 @@ fn skip_bwd<T: Real>(
     d: &SkipDims,
     slope: T,
     with_dx: bool,
+    dx_from: usize,
 ) -> (Option<Vec<T>>, Vec<T>, Vec<T>) {
     let SkipDims { p, f, k } = *d;
     let wt = skip_transpose(wb, d);
@@ -1280,24 +1308,21 @@ fn skip_bwd<T: Real>(
         let (xc, gc) = (&x[i * cx..i * cx + rows * p * f], &g[i * cg..i * cg + rows * k]);
         let goc = &go[i * co..i * co + rows * p];
         #[cfg(target_arch = "x86_64")]
-        if fast && dxc.is_none() {
+        if fast {
             let slope = slope.to_f32().expect("f32");
             // SAFETY: T is f32 and the CPU has AVX-512F (`use_skip16`).
             unsafe {
-                skip16::bwd(
-                    as_f32(xc),
-                    as_f32(&wt),
-                    as_f32(gc),
-                    as_f32(goc),
-                    as_f32_mut(dgc),
-                    as_f32_mut(&mut dwt),
-                    p,
-                    slope,
-                )
+                let (xc, wt, gc, goc) = (as_f32(xc), as_f32(&wt), as_f32(gc), as_f32(goc));
+                let (dgc, dw) = (as_f32_mut(dgc), as_f32_mut(&mut dwt));
+                let dxc = dxc.map(|dx| (as_f32_mut(dx), dx_from));
+                match f {
+                    CHANNELS => skip16::bwd::<CHANNELS>(xc, wt, gc, goc, dxc, dgc, dw, p, slope),
+                    _ => skip16::bwd::<{ CHANNELS + 16 }>(xc, wt, gc, goc, dxc, dgc, dw, p, slope),
+                }
             };
             return dwt;
         }
-        best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope));
+        best(|| by_width!(k, skip_bwd_rows, T, xc, &wt, gc, goc, dxc, dgc, &mut dwt, d, slope, dx_from));
         dwt
     };
     let par = x.len() >= PAR_MIN && rayon::current_num_threads() > 1;
@@ -1385,8 +1410,16 @@ impl CustomOp3 for VoxelSkip {
                 let x = x.contiguous()?;
                 let (xg, xl) = x.storage_and_layout();
                 let xs = cpu(&xg, "voxel skip bwd")?;
-                let (dx, dwb, dg) =
-                    skip_bwd::<$t>(slice(xs, xl)?, &to_vec(wb)?, &to_vec(g)?, &to_vec(&grad)?, &d, $slope, with_dx);
+                let (dx, dwb, dg) = skip_bwd::<$t>(
+                    slice(xs, xl)?,
+                    &to_vec(wb)?,
+                    &to_vec(g)?,
+                    &to_vec(&grad)?,
+                    &d,
+                    $slope,
+                    with_dx,
+                    self.dx_from,
+                );
                 (
                     dx.map(|dx| Tensor::from_vec(dx, x.shape(), &dev)).transpose()?,
                     Tensor::from_vec(dwb, wb.shape(), &dev)?,
@@ -1406,7 +1439,13 @@ impl CustomOp3 for VoxelSkip {
 /// `out [R, P] = sum_j g[r, j] * leaky_relu(w[j] . x[r, v] + b[j], slope)` for `x [R, P, f]`,
 /// `wb [k, f + 1]` (`[w | b]`) and `g [R, k]`, with its backward.
 pub fn voxel_skip(x: &Tensor, wb: &Tensor, g: &Tensor, slope: f64) -> Result<Tensor> {
-    x.contiguous()?.apply_op3(&wb.contiguous()?, &g.contiguous()?, VoxelSkip { slope })
+    voxel_skip_dx_from(x, wb, g, slope, 0)
+}
+
+/// [`voxel_skip`] whose backward gives `x` a gradient in its channels from `dx_from` on only (zero
+/// before): `x` is the voxels' own channels (data) followed by trained features.
+pub fn voxel_skip_dx_from(x: &Tensor, wb: &Tensor, g: &Tensor, slope: f64, dx_from: usize) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(&wb.contiguous()?, &g.contiguous()?, VoxelSkip { slope, dx_from })
 }
 
 #[cfg(test)]
@@ -1472,38 +1511,57 @@ mod tests {
     /// leaky slope) and several chunks of rows.
     #[test]
     fn skip16_matches_the_scalar_kernels() {
-        let (rows, p, f, k) = (2 * SKIP_ROWS + 5, 27, CHANNELS, 16);
-        let val = |i: usize, a: f32| (i as f32 * a).sin() * 1.3;
-        let x: Vec<f32> = (0..rows * p * f).map(|i| val(i, 0.37)).collect();
-        let wb: Vec<f32> = (0..k * (f + 1)).map(|i| val(i, 1.91) * 0.5).collect();
-        let g: Vec<f32> = (0..rows * k).map(|i| val(i, 0.53)).collect();
-        let go: Vec<f32> = (0..rows * p).map(|i| val(i, 0.71)).collect();
-        let d = SkipDims { p, f, k };
-        let wt = skip_transpose(&wb, &d);
-        let slope = 0.02f32;
-        // scalar references, one chunk of rows as skip_fwd / skip_bwd take them
-        let mut want_o = vec![0f32; rows * p];
-        skip_fwd_rows::<f32, 16>(&x, &wt, &g, &mut want_o, &d, slope);
-        let mut want_dg = vec![0f32; rows * k];
-        let mut want_dw = vec![0f32; (f + 1) * k];
-        skip_bwd_rows::<f32, 16>(&x, &wt, &g, &go, None, &mut want_dg, &mut want_dw, &d, slope);
-        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-        assert!(want_o.iter().any(|&v| v < 0.0) && want_o.iter().any(|&v| v > 0.0));
-        // the AVX-512 kernels, where the CPU has them
-        if !use_skip16::<f32>(&d) {
-            eprintln!("no AVX-512F here: skip16 not checked");
-            return;
-        }
-        #[cfg(target_arch = "x86_64")]
-        {
-            let mut o = vec![0f32; rows * p];
-            // SAFETY: the CPU has AVX-512F (checked).
-            unsafe { skip16::fwd(&x, &wt, &g, &mut o, p, slope) };
-            assert_eq!(bits(&o), bits(&want_o));
-            let (mut dg, mut dw) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k]);
-            unsafe { skip16::bwd(&x, &wt, &g, &go, &mut dg, &mut dw, p, slope) };
-            assert_eq!(bits(&dg), bits(&want_dg));
-            assert_eq!(bits(&dw), bits(&want_dw));
+        // the voxels' 10 channels, and those with the 16 features of `voxel_conv` (dx from 10 on)
+        for (f, dx_from) in [(CHANNELS, None), (CHANNELS + 16, Some(CHANNELS)), (CHANNELS + 16, Some(0))] {
+            let (rows, p, k) = (2 * SKIP_ROWS + 5, 27, 16);
+            let val = |i: usize, a: f32| (i as f32 * a).sin() * 1.3;
+            let x: Vec<f32> = (0..rows * p * f).map(|i| val(i, 0.37)).collect();
+            let wb: Vec<f32> = (0..k * (f + 1)).map(|i| val(i, 1.91) * 0.5).collect();
+            let g: Vec<f32> = (0..rows * k).map(|i| val(i, 0.53)).collect();
+            let go: Vec<f32> = (0..rows * p).map(|i| val(i, 0.71)).collect();
+            let d = SkipDims { p, f, k };
+            let wt = skip_transpose(&wb, &d);
+            let slope = 0.02f32;
+            // scalar references, one chunk of rows as skip_fwd / skip_bwd take them
+            let mut want_o = vec![0f32; rows * p];
+            skip_fwd_rows::<f32, 16>(&x, &wt, &g, &mut want_o, &d, slope);
+            let mut want_dg = vec![0f32; rows * k];
+            let mut want_dw = vec![0f32; (f + 1) * k];
+            let mut want_dx = vec![0f32; x.len()];
+            let from = dx_from.unwrap_or(0);
+            let wdx = dx_from.map(|_| want_dx.as_mut_slice());
+            skip_bwd_rows::<f32, 16>(&x, &wt, &g, &go, wdx, &mut want_dg, &mut want_dw, &d, slope, from);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert!(want_o.iter().any(|&v| v < 0.0) && want_o.iter().any(|&v| v > 0.0));
+            if let Some(from) = dx_from {
+                assert!(want_dx.chunks(f).all(|v| v[..from].iter().all(|&e| e == 0.0)));
+                assert!(want_dx.iter().any(|&e| e != 0.0));
+            }
+            // the AVX-512 kernels, where the CPU has them
+            if !use_skip16::<f32>(&d) {
+                eprintln!("no AVX-512F here: skip16 not checked");
+                return;
+            }
+            #[cfg(target_arch = "x86_64")]
+            {
+                let mut o = vec![0f32; rows * p];
+                let (mut dg, mut dw, mut dx) = (vec![0f32; rows * k], vec![0f32; (f + 1) * k], vec![0f32; x.len()]);
+                // SAFETY: the CPU has AVX-512F (checked).
+                unsafe {
+                    if f == CHANNELS {
+                        skip16::fwd::<CHANNELS>(&x, &wt, &g, &mut o, p, slope);
+                        skip16::bwd::<CHANNELS>(&x, &wt, &g, &go, None, &mut dg, &mut dw, p, slope);
+                    } else {
+                        skip16::fwd::<{ CHANNELS + 16 }>(&x, &wt, &g, &mut o, p, slope);
+                        let adx = dx_from.map(|from| (dx.as_mut_slice(), from));
+                        skip16::bwd::<{ CHANNELS + 16 }>(&x, &wt, &g, &go, adx, &mut dg, &mut dw, p, slope);
+                    }
+                }
+                assert_eq!(bits(&o), bits(&want_o));
+                assert_eq!(bits(&dg), bits(&want_dg));
+                assert_eq!(bits(&dw), bits(&want_dw));
+                assert_eq!(bits(&dx), bits(&want_dx), "dx, {f} channels");
+            }
         }
     }
 

@@ -521,7 +521,8 @@ impl PerceiverIO {
                 // each voxel's neighbourhood features join its own channels
                 x = Tensor::cat(&[&x, h], 2)?;
             }
-            let s = super::fused::voxel_skip(&x, &wb, &g, LRELU)?;
+            // the voxels' own channels are data: the backward's dx covers the convolution's features
+            let s = super::fused::voxel_skip_dx_from(&x, &wb, &g, LRELU, CHANNELS)?;
             let s = match c.trans_up {
                 1 => s.reshape((b, t, p * p * p))?,
                 // each voxel's term on its up^3 cells: (p, up) per axis merges into the token's p * up
