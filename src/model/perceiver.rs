@@ -585,7 +585,6 @@ fn window(h: &Tensor, at: &[u32], n: usize, p: usize, w: usize) -> Result<Tensor
     let m = h.dim(2)?;
     let b = at.len();
     let n3 = n * n * n;
-    let q = n / p;
     let r = (w / 2) as isize;
     let mut rows = Vec::with_capacity(b * w.pow(3));
     for (i, &v) in at.iter().enumerate() {
@@ -597,9 +596,7 @@ fn window(h: &Tensor, at: &[u32], n: usize, p: usize, w: usize) -> Result<Tensor
                     let (a, bb, c) = (x + dx, y + dy, z + dz);
                     let inside = [a, bb, c].iter().all(|k| (0..n as isize).contains(k));
                     rows.push(if inside {
-                        let (a, bb, c) = (a as usize, bb as usize, c as usize);
-                        let token = ((a / p) * q + bb / p) * q + c / p;
-                        (i * n3 + token * p * p * p + ((a % p) * p + bb % p) * p + c % p) as u32
+                        (i * n3 + super::vconv::patch_row(n, p, (a as usize, bb as usize, c as usize))) as u32
                     } else {
                         (b * n3) as u32
                     });

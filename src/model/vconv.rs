@@ -43,14 +43,20 @@ struct Dims {
     m: usize,
 }
 
+/// The patch-order row of voxel (x, y, z) of an `n^3` grid in patches of `p^3`: token
+/// `((x/p) q + y/p) q + z/p`, then the voxel's place in its patch, as `perceiver::patchify`
+/// orders them.
+#[inline(always)]
+pub(crate) fn patch_row(n: usize, p: usize, (x, y, z): (usize, usize, usize)) -> usize {
+    let q = n / p;
+    let token = ((x / p) * q + y / p) * q + z / p;
+    token * p * p * p + ((x % p) * p + y % p) * p + z % p
+}
+
 impl Dims {
-    /// The patch-order row of voxel (x, y, z): token `((x/p) q + y/p) q + z/p`, then the voxel's
-    /// place in its patch, as `perceiver::patchify` orders them.
     #[inline(always)]
     fn row(&self, x: usize, y: usize, z: usize) -> usize {
-        let (p, q) = (self.p, self.n / self.p);
-        let token = ((x / p) * q + y / p) * q + z / p;
-        token * p * p * p + ((x % p) * p + y % p) * p + z % p
+        patch_row(self.n, self.p, (x, y, z))
     }
 }
 
