@@ -977,17 +977,24 @@ struct SkipDims {
     k: usize,
 }
 
+/// A row-major `[rows, len / rows]` matrix transposed: the voxel skip's and the voxel
+/// convolution's `[w | b]` to the feature-last layout their loops read, and their weight
+/// gradients back.
+pub(crate) fn transpose<T: Real>(a: &[T], rows: usize) -> Vec<T> {
+    let cols = a.len() / rows;
+    let mut t = vec![T::zero(); a.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = a[r * cols + c];
+        }
+    }
+    t
+}
+
 /// `[w | b]` as `[k, f + 1]` -> `wt [f + 1, k]` (row `f` the bias), so the loops over the
 /// k features run over contiguous memory and vectorise.
 fn skip_transpose<T: Real>(wb: &[T], d: &SkipDims) -> Vec<T> {
-    let SkipDims { f, k, .. } = *d;
-    let mut wt = vec![T::zero(); (f + 1) * k];
-    for j in 0..k {
-        for c in 0..=f {
-            wt[c * k + j] = wb[j * (f + 1) + c];
-        }
-    }
-    wt
+    transpose(wb, d.k)
 }
 
 /// Widths of the voxel skip that have a kernel (the feature loops unrolled to a constant length).
@@ -1343,13 +1350,7 @@ fn skip_bwd<T: Real>(
         }
     }
     // back to [k, f + 1]
-    let mut dwb = vec![T::zero(); k * (f + 1)];
-    for j in 0..k {
-        for c in 0..=f {
-            dwb[j * (f + 1) + c] = dwt[c * k + j];
-        }
-    }
-    (with_dx.then_some(dx), dwb, dg)
+    (with_dx.then_some(dx), transpose(&dwt, f + 1), dg)
 }
 
 fn skip_dims(x: &Layout, wb: &Layout, g: &Layout) -> Result<SkipDims> {

@@ -505,16 +505,13 @@ impl PerceiverIO {
         // `voxel_conv`: each voxel's features from its neighbourhood, [b t, p^3, m] in patch order
         let vfeat = match &self.vconv {
             Some(conv) => {
-                let cb = conv.bias().ok_or_else(|| candle_core::Error::Msg("skip.conv has no bias".into()))?;
-                let cwb = Tensor::cat(&[conv.weight(), &cb.unsqueeze(1)?], 1)?;
-                Some(lrelu(&super::vconv::voxel_conv(voxels, &cwb, p, c.voxel_conv_size)?)?)
+                Some(lrelu(&super::vconv::voxel_conv(voxels, &with_bias(conv, "skip.conv")?, p, c.voxel_conv_size)?)?)
             }
             None => None,
         };
         if let Some((voxel, gate)) = &self.skip {
             // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`fused::voxel_skip`)
-            let bias = voxel.bias().ok_or_else(|| candle_core::Error::Msg("skip.voxel has no bias".into()))?;
-            let wb = Tensor::cat(&[voxel.weight(), &bias.unsqueeze(1)?], 1)?;
+            let wb = with_bias(voxel, "skip.voxel")?;
             let g = gate.forward(&u)?.reshape((b * t, c.voxel_skip))?;
             let mut x = patches.reshape((b * t, p * p * p, f))?;
             if let Some(h) = &vfeat {
@@ -576,6 +573,12 @@ impl PerceiverIO {
             collision: out.narrow(1, r + 2, 2)?,
         })
     }
+}
+
+/// A linear layer's `[w | b]` (`[out, in + 1]`), as the fused voxel kernels take it.
+fn with_bias(l: &Linear, name: &str) -> Result<Tensor> {
+    let b = l.bias().ok_or_else(|| candle_core::Error::Msg(format!("{name} has no bias")))?;
+    Tensor::cat(&[l.weight(), &b.unsqueeze(1)?], 1)
 }
 
 /// `local_window`: the features (`h [b t, p^3, m]`, patch order) of the `w^3` voxels centred on

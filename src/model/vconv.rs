@@ -16,7 +16,7 @@
 //! Samples run on separate threads, and each sums in a fixed order (the occupied voxels in C
 //! order, the offsets in C order), so the bits do not depend on the thread count.
 
-use super::fused::{cpu, slice, Real};
+use super::fused::{cpu, slice, transpose, Real};
 use crate::voxel::CHANNELS;
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
@@ -118,23 +118,11 @@ fn each_target(d: &Dims, rows: &[u32], (x, y, z): (usize, usize, usize), mut f: 
     }
 }
 
-/// `[m, K + 1]` (weights, then the bias) -> `[K + 1, m]`, so the loops over the m features run
-/// over contiguous memory.
-fn transpose<T: Real>(wb: &[T], m: usize) -> Vec<T> {
-    let k1 = wb.len() / m;
-    let mut wt = vec![T::zero(); wb.len()];
-    for j in 0..m {
-        for c in 0..k1 {
-            wt[c * m + j] = wb[j * k1 + c];
-        }
-    }
-    wt
-}
-
 fn fwd<T: Real>(vox: &[T], wb: &[T], d: &Dims) -> Vec<T> {
     let Dims { n, m, .. } = *d;
     let n3 = n * n * n;
     let k = conv_inputs(d.s);
+    // [m, K + 1] -> [K + 1, m]: the loops over the m features run over contiguous memory
     let wt = transpose(wb, m);
     let bias = &wt[k * m..(k + 1) * m];
     let table = rows(d);
@@ -196,13 +184,7 @@ fn bwd<T: Real>(vox: &[T], g: &[T], d: &Dims) -> Vec<T> {
         }
     }
     // back to [m, K + 1]
-    let mut dwb = vec![T::zero(); dwt.len()];
-    for j in 0..m {
-        for c in 0..=k {
-            dwb[j * (k + 1) + c] = dwt[c * m + j];
-        }
-    }
-    dwb
+    transpose(&dwt, k + 1)
 }
 
 impl CustomOp2 for VoxelConv {
