@@ -5,6 +5,10 @@
 //! `cargo bench --bench policy`. Peer (stack-notes): PyTorch 2.15 (MKL) on this machine, the same
 //! architecture with AdamW: 16.2 it/s on 2 threads, 10.6 on 1.
 //!
+//! `cpu_shipped_*` is the shipped preset (voxel skip, voxel convolution, local heads) on the
+//! synthetic grid, where every voxel is occupied (the sparse convolution's worst case);
+//! `cpu_shipped_scene_*` is the same on a real scene's grid.
+//!
 //! Also times one forward pass of the paper-size model (100^3, 2048 x 512 latents, depth 6).
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
@@ -23,13 +27,23 @@ fn train_step(c: &mut Criterion) {
     // preset adds one with its convolution and the local heads, timed as `cpu_shipped_*` (on the
     // synthetic grid every voxel is occupied, the sparse convolution's worst case)
     let peer = shipped.peer();
+    let scene = scene_grid(shipped.grid);
     let mut g = c.benchmark_group("train_step");
     g.sample_size(20);
-    for (name, cfg) in [("cpu_default", &peer), ("cpu_shipped", &shipped)] {
+    // `cpu_shipped_scene_*` is the shipped preset on a real scene's grid (a few percent of the
+    // voxels occupied, as in training), the figure that training time follows
+    for (name, cfg, grid) in
+        [("cpu_default", &peer, None), ("cpu_shipped", &shipped, None), ("cpu_shipped_scene", &shipped, Some(&scene))]
+    {
         let policy = Policy::new(cfg, false, 0).expect("builds");
         eprintln!("{name}: {} parameters", policy.total_params());
         let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).expect("optimiser");
-        let batch = synthetic_samples(cfg.grid, cfg.lang_len, 4);
+        let mut batch = synthetic_samples(cfg.grid, cfg.lang_len, 4);
+        if let Some(grid) = grid {
+            for s in batch.iter_mut() {
+                s.voxels.copy_from_slice(grid);
+            }
+        }
         for workers in [1usize, 2] {
             g.bench_function(format!("{name}_batch4_threads{workers}"), |b| {
                 opt.threads = workers;
@@ -49,6 +63,26 @@ fn train_step(c: &mut Criterion) {
         }
     }
     g.finish();
+}
+
+/// The tabletop scene (table, gripper, 20 objects) as the front camera sees it, voxelised into
+/// the workspace's `n`^3 grid (at 32^3, 1,133 of 32,768 voxels occupied).
+fn scene_grid(n: usize) -> Vec<f32> {
+    use nbagent::config::SimConfig;
+    use nbagent::sim::{scene, CameraRig, Frame, Renderer, World};
+    let cfg = SimConfig::default_preset();
+    let mut world = World::new(&cfg);
+    scene::lookup("tabletop")
+        .expect("tabletop scene")
+        .build_into(&mut world, &mut nbagent::util::rng_for(0, "bench"), 0, 60)
+        .expect("builds");
+    let rig = CameraRig::from_config(&cfg.cameras);
+    let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
+    Renderer::new().render(&world, &rig.front, &mut frame);
+    let mut grid = nbagent::voxel::VoxelGrid::new(nbagent::voxel::GridSpec::rlbench(n).expect("grid"));
+    let out = grid.voxelize(&rig.front.world_points(&frame), &frame.rgb).expect("voxelizes").to_vec();
+    eprintln!("scene grid: {} of {} voxels occupied", grid.occupied(), n * n * n);
+    out
 }
 
 fn paper_forward(_c: &mut Criterion) {
