@@ -61,7 +61,7 @@ fn demos_stages_eval_and_report() {
         dir,
     ));
     std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
-    for method in ["nbagent", "er"] {
+    for method in ["nbagent", "er", "lwf"] {
         let run = format!("runs/{method}");
         let out =
             ok(nbagent(&["train", "--setting", "tiny.toml", "--method", method, "--run", &run, "--data", "data"], dir));
@@ -94,7 +94,11 @@ fn demos_stages_eval_and_report() {
             // SEP: the second stage trains fewer parameters (trunk frozen, new slots only)
             assert!(tp[1].as_u64().unwrap() < tp[0].as_u64().unwrap(), "{tp:?}");
             assert!(res["routing_accuracy"].as_f64().is_some());
-            // SRD is active in stage 2: the log's extra term is positive on some iteration
+        } else {
+            assert_eq!(tp[0], tp[1]);
+        }
+        if method != "er" {
+            // SRD / LwF's KD is active in stage 2: the log's extra term is positive on some iteration
             let log = std::fs::read_to_string(r.join("train_log.jsonl")).unwrap();
             let extra: Vec<f64> = log
                 .lines()
@@ -102,9 +106,7 @@ fn demos_stages_eval_and_report() {
                 .filter(|v| v["stage"] == 1)
                 .map(|v| v["extra"].as_f64().unwrap())
                 .collect();
-            assert!(extra.iter().any(|&e| e > 0.0), "{extra:?}");
-        } else {
-            assert_eq!(tp[0], tp[1]);
+            assert!(extra.iter().any(|&e| e > 0.0), "{method}: {extra:?}");
         }
         let png = std::fs::read(r.join("matrix.png")).unwrap();
         assert_eq!(&png[1..4], b"PNG");
@@ -114,8 +116,8 @@ fn demos_stages_eval_and_report() {
         let out = ok(nbagent(&["metrics", "--matrix", &format!("{run}/matrix.csv"), "--base", "2"], dir));
         assert!(out.contains("| Base | Novel | All | Avg | For |"), "{out}");
     }
-    let out = ok(nbagent(&["report", "--runs", "runs/nbagent", "runs/er", "--out", "runs/report"], dir));
-    assert!(out.contains("| nbagent |") && out.contains("| er |"), "{out}");
+    let out = ok(nbagent(&["report", "--runs", "runs/nbagent", "runs/er", "runs/lwf", "--out", "runs/report"], dir));
+    assert!(out.contains("| nbagent |") && out.contains("| er |") && out.contains("| lwf |"), "{out}");
     // the compute table: one row per run, with its setting and seed
     let compute = out.split("Compute per run:").nth(1).expect("a compute table");
     assert!(compute.contains("| nbagent | ") && compute.contains("| er | "), "{compute}");

@@ -32,7 +32,7 @@ pub struct TrainArgs {
     /// Override the seed.
     #[arg(long)]
     pub seed: Option<u64>,
-    /// Override the method: joint, ft, er, nbagent.
+    /// Override the method: joint, ft, er, lwf, nbagent.
     #[arg(long)]
     pub method: Option<String>,
     /// Task order (1 = the paper's IDs; 2 and 3 are the setting's fixed permutations).
@@ -64,7 +64,7 @@ pub fn run(a: TrainArgs) -> Result<i32> {
     }
     if let Some(m) = &a.method {
         setting.method = crate::config::setting::Method::parse(m)
-            .ok_or_else(|| anyhow::anyhow!("--method {m:?}: one of joint, ft, er, nbagent"))?;
+            .ok_or_else(|| anyhow::anyhow!("--method {m:?}: one of joint, ft, er, lwf, nbagent"))?;
         if setting.method == crate::config::setting::Method::Joint && setting.stages.len() != 1 {
             anyhow::bail!(
                 "--method joint: joint training is one stage; use a joint setting (kitchen-joint, living-joint)"

@@ -32,6 +32,8 @@ pub enum Method {
     Ft,
     /// Experience replay: half of every batch from the replay memory of old skills.
     Er,
+    /// LwF: ER's replay plus KD to the previous stage's policy on every sample (`[lwf]`).
+    Lwf,
     /// NBAgent: SEP (skill bank, skill latents and LoRA) + SRD (KL to the previous stage's policy
     /// on memory samples) with replay; SSR is not in yet.
     Nbagent,
@@ -43,12 +45,13 @@ impl Method {
             Method::Joint => "joint",
             Method::Ft => "ft",
             Method::Er => "er",
+            Method::Lwf => "lwf",
             Method::Nbagent => "nbagent",
         }
     }
 
     pub fn parse(s: &str) -> Option<Method> {
-        [Method::Joint, Method::Ft, Method::Er, Method::Nbagent].into_iter().find(|m| m.name() == s)
+        [Method::Joint, Method::Ft, Method::Er, Method::Lwf, Method::Nbagent].into_iter().find(|m| m.name() == s)
     }
 }
 
@@ -99,6 +102,26 @@ fn default_tau() -> f64 {
 impl Default for SrdConfig {
     fn default() -> Self {
         SrdConfig { lambda: 0.2, tau: 2.0 }
+    }
+}
+
+/// LwF's distillation: weight lambda_o and temperature T (Li & Hoiem: 1 and 2).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LwfConfig {
+    #[serde(default = "default_lambda_o")]
+    pub lambda: f64,
+    #[serde(default = "default_tau")]
+    pub tau: f64,
+}
+
+fn default_lambda_o() -> f64 {
+    1.0
+}
+
+impl Default for LwfConfig {
+    fn default() -> Self {
+        LwfConfig { lambda: 1.0, tau: 2.0 }
     }
 }
 
@@ -213,6 +236,8 @@ pub struct Setting {
     pub eval: EvalConfig,
     #[serde(default)]
     pub srd: SrdConfig,
+    #[serde(default)]
+    pub lwf: LwfConfig,
     /// The stages, either listed (`[[stages]]`) or made from `skills` (task order 1, the paper's
     /// IDs), `base` skills in the first stage and `step` in each later one, with
     /// `base_iterations` / `step_iterations`; `orders` holds task orders 2 and 3 (permutations of
@@ -378,6 +403,12 @@ impl Setting {
         if !(self.srd.tau > 0.0 && self.srd.tau.is_finite()) {
             return Err(src.invalid("srd.tau", self.srd.tau, "a positive number"));
         }
+        if !(self.lwf.tau > 0.0 && self.lwf.tau.is_finite()) {
+            return Err(src.invalid("lwf.tau", self.lwf.tau, "a positive number"));
+        }
+        if !(self.lwf.lambda >= 0.0 && self.lwf.lambda.is_finite()) {
+            return Err(src.invalid("lwf.lambda", self.lwf.lambda, "a number >= 0"));
+        }
         if self.method == Method::Joint && self.stages.len() != 1 {
             return Err(src.invalid("method", "\"joint\"", "a single [[stages]] table (joint training is one stage)"));
         }
@@ -474,5 +505,12 @@ mod tests {
         assert!(err.contains("huge") && err.contains("tiny, cpu, paper"), "{err}");
         let err = Setting::load("kitchen-9-9").unwrap_err().to_string();
         assert!(err.contains("kitchen-joint"), "{err}");
+        let err = Setting::from_toml(&format!("{base}\n[lwf]\ntau = 0\n"), o).unwrap_err().to_string();
+        assert!(err.contains("lwf.tau"), "{err}");
+        let err = Setting::from_toml(&format!("{base}\n[lwf]\nlamda = 1\n"), o).unwrap_err().to_string();
+        assert!(err.contains("lamda"), "{err}");
+        let lwf = Setting::from_toml(&format!("{base}\n[lwf]\nlambda = 0.5\n"), o).unwrap().lwf;
+        assert_eq!((lwf.lambda, lwf.tau), (0.5, 2.0));
+        assert_eq!(Method::parse("lwf"), Some(Method::Lwf));
     }
 }

@@ -6,6 +6,8 @@
 pub mod er;
 pub mod finetune;
 pub mod joint;
+pub mod kd;
+pub mod lwf;
 pub mod nbagent;
 
 use crate::config::setting::{Method, Setting};
@@ -23,6 +25,8 @@ pub struct LossInput<'a> {
     pub memory: &'a [bool],
     /// Memory samples in the whole batch (all chunks), for per-batch means.
     pub memory_in_batch: usize,
+    /// Samples in the whole batch (all chunks).
+    pub batch: usize,
 }
 
 pub trait Strategy: Send + Sync {
@@ -38,6 +42,11 @@ pub trait Strategy: Send + Sync {
     /// Keep the previous stage's policy, frozen, as a teacher.
     fn teacher(&self) -> bool {
         false
+    }
+    /// Does a chunk with these samples (`true`: from the memory) need the teacher's outputs?
+    /// Default: where it holds memory samples (the teacher's forward is skipped elsewhere).
+    fn distils(&self, memory: &[bool]) -> bool {
+        memory.iter().any(|&m| m)
     }
     /// Does variable `name` train in `stage`? Default: everything, except SEP slots, which train
     /// only in the stage that opened them.
@@ -63,6 +72,7 @@ pub fn for_method(setting: &Setting) -> Box<dyn Strategy> {
         Method::Joint => Box::new(joint::Joint),
         Method::Ft => Box::new(finetune::FineTuning),
         Method::Er => Box::new(er::ExperienceReplay),
+        Method::Lwf => Box::new(lwf::Lwf { lambda: setting.lwf.lambda, tau: setting.lwf.tau }),
         Method::Nbagent => Box::new(nbagent::NbAgent { lambda: setting.srd.lambda, tau: setting.srd.tau }),
     }
 }

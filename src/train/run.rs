@@ -132,9 +132,9 @@ pub fn batch_grads(
             for (v, t) in part_v.iter_mut().zip(&parts) {
                 *v += t.to_scalar::<f32>()? as f64 * share;
             }
-            // the teacher only where the strategy's loss will read it (memory samples present)
+            // the teacher only where the strategy's loss will read it
             let t_out = match teacher {
-                Some(t) if memory.iter().any(|&m| m) => Some(t.model.forward_level(
+                Some(t) if strategy.distils(&memory) => Some(t.model.forward_level(
                     voxels,
                     &batch.proprio,
                     &batch.lang,
@@ -149,6 +149,7 @@ pub fn batch_grads(
                 teacher: t_out.as_ref(),
                 memory: &memory,
                 memory_in_batch,
+                batch: b,
             })?;
             if let Some(e) = extra {
                 extra_v += e.to_scalar::<f32>()? as f64;
@@ -428,8 +429,22 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     if opts.resume {
         let stored = std::fs::read_to_string(root.join("setting.json"))
             .with_context(|| format!("--resume: {} is not a run directory", root.display()))?;
-        if stored != setting_json {
-            bail!("--resume: {} was started with another setting (see its setting.json)", root.display());
+        // compared as settings, not as text: a run written before a defaulted key was added
+        // (e.g. `[lwf]`) reads with that key's default and still resumes
+        let stored: Setting = serde_json::from_str(&stored)
+            .with_context(|| format!("--resume: {}/setting.json does not read as a setting", root.display()))?;
+        let (was, now) = (serde_json::to_value(&stored)?, serde_json::to_value(setting)?);
+        if was != now {
+            let keys: Vec<&String> = match (&was, &now) {
+                (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+                    b.keys().filter(|k| a.get(*k) != b.get(*k)).collect()
+                }
+                _ => Vec::new(),
+            };
+            bail!(
+                "--resume: {} was started with another setting (differs in {keys:?}; see its setting.json)",
+                root.display()
+            );
         }
     } else if latest.is_some() || root.join("setting.json").exists() {
         bail!(
