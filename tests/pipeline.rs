@@ -94,6 +94,23 @@ fn demos_stages_eval_and_report() {
             // SEP: the second stage trains fewer parameters (trunk frozen, new slots only)
             assert!(tp[1].as_u64().unwrap() < tp[0].as_u64().unwrap(), "{tp:?}");
             assert!(res["routing_accuracy"].as_f64().is_some());
+            // every slot a stage opens trains in it, also one that opens mid-stage: its latents
+            // are in the stage's last optimiser state
+            for (m, iters) in [(0, 4), (1, 3)] {
+                let ck = r.join(format!("checkpoints/stage{m}-iter{iters:07}"));
+                let st: serde_json::Value =
+                    serde_json::from_slice(&std::fs::read(ck.join("state.json")).unwrap()).unwrap();
+                let opened: Vec<u64> =
+                    st["bank"]["opened"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+                let bytes = std::fs::read(ck.join("optimizer.safetensors")).unwrap();
+                let opt = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+                let names: Vec<String> = opt.names().into_iter().map(|n| n.to_string()).collect();
+                let mine: Vec<usize> = (0..opened.len()).filter(|&h| opened[h] == m).collect();
+                assert!(!mine.is_empty(), "stage {m} opened no slot: {opened:?}");
+                for h in mine {
+                    assert!(names.contains(&format!("m/sep.latents.{h}")), "stage {m}: slot {h} did not train");
+                }
+            }
         } else {
             assert_eq!(tp[0], tp[1]);
         }

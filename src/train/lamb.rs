@@ -50,6 +50,24 @@ impl Lamb {
         Ok(Lamb { cfg, params, steps: 0, threads: 1, frozen })
     }
 
+    /// Start optimising the variables of `map` that pass `add` and are not held yet (zero
+    /// moments), e.g. the slots SEP opens in the middle of a stage. Returns how many were added.
+    pub fn extend(&mut self, map: &VarMap, add: &dyn Fn(&str) -> bool) -> Result<usize> {
+        let data = map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
+        let mut added = 0;
+        for (name, var) in data.iter().filter(|(n, _)| add(n)) {
+            if self.params.iter().any(|p| &p.0 == name) {
+                continue;
+            }
+            let (m, v) = (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
+            self.frozen.remove(&var.as_tensor().id());
+            self.params.push((name.clone(), var.clone(), m, v));
+            added += 1;
+        }
+        self.params.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(added)
+    }
+
     /// The ids of the variables of the map this optimiser was made from that it does not hold
     /// (the stage's frozen parameters), for [`candle_core::Tensor::backward_with_frozen`]:
     /// backward then computes no weight gradient that would be thrown away.
@@ -413,6 +431,27 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
     use candle_nn::VarBuilder;
+
+    #[test]
+    fn extend_trains_a_variable_that_was_frozen() {
+        let dev = Device::Cpu;
+        let map = VarMap::new();
+        let vb = VarBuilder::from_varmap(&map, DType::F32, &dev);
+        let a = vb.get_with_hints(2, "a", candle_nn::Init::Const(1.0)).unwrap();
+        let b = vb.get_with_hints(2, "b", candle_nn::Init::Const(1.0)).unwrap();
+        let mut opt = Lamb::new(&map, LambConfig::default(), &|n| n == "a").unwrap();
+        assert_eq!((opt.params.len(), opt.frozen_ids().len()), (1, 1));
+        assert!(opt.frozen_ids().contains(&b.id()));
+        assert_eq!(opt.extend(&map, &|n| n == "b").unwrap(), 1);
+        assert_eq!(opt.extend(&map, &|n| n == "b").unwrap(), 0, "already held");
+        assert!(opt.frozen_ids().is_empty());
+        assert_eq!(opt.params.iter().map(|p| p.0.as_str()).collect::<Vec<_>>(), ["a", "b"]);
+        let loss = (a.sum_all().unwrap() + b.sqr().unwrap().sum_all().unwrap()).unwrap();
+        let before: Vec<f32> = b.to_vec1().unwrap();
+        opt.backward_step(&loss).unwrap();
+        let after: Vec<f32> = map.data().lock().unwrap()["b"].as_tensor().to_vec1().unwrap();
+        assert!(after.iter().zip(&before).all(|(x, y)| x < y), "{before:?} -> {after:?}");
+    }
 
     #[test]
     fn one_step_matches_a_hand_computation() {

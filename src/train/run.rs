@@ -21,7 +21,7 @@ use crate::eval::metrics::Matrix;
 use crate::eval::report::{Compute, Results, RESULTS_FORMAT};
 use crate::eval::SkillEval;
 use crate::lang::TextEncoder;
-use crate::model::perceiver::q_loss_parts_soft;
+use crate::model::perceiver::{q_loss_parts_soft, Group};
 use crate::model::policy::Policy;
 use crate::model::sep::Codes;
 use crate::strategy::{for_method, LossInput, Strategy};
@@ -230,6 +230,22 @@ fn open_slots(
             }
         }
     }
+    Ok(())
+}
+
+/// Add the variables of SEP slots that opened during stage `m`'s training to the optimiser (the
+/// strategy decides whether they train), so a slot trains in the stage that opens it wherever in
+/// the stage that happens. (Before this, a slot opened after the stage's first step was never
+/// trained, and `--resume` of such a run failed on its missing moments.)
+fn train_new_slots(opt: &mut Lamb, policy: &Policy, strategy: &dyn Strategy, m: usize, opened: &[usize]) -> Result<()> {
+    if opened.is_empty() {
+        return Ok(());
+    }
+    let bank = policy.bank.as_ref();
+    opt.extend(&policy.map, &|n| match Group::of(n) {
+        Group::Slot(h) => opened.contains(&h) && strategy.trainable(n, m, bank),
+        _ => false,
+    })?;
     Ok(())
 }
 
@@ -585,6 +601,9 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             let it = state.iteration;
             let mut rng = crate::util::rng_for(setting.seed, &format!("batch/{m}/{it}"));
             let samples = batcher.draw(&mut rng, &data, &mem_refs, t.batch, t.augmentation(), &enc)?;
+            // slots that open now (Algorithm 2 on a sample whose instruction no key matches any
+            // more, e.g. after the EMA moved it) train from this step on, like the stage's others
+            let mut opened_now: Vec<usize> = Vec::new();
             let codes: Option<Vec<usize>> = match policy.bank.as_mut() {
                 None => None,
                 Some(bank) => Some(match setting.routing {
@@ -599,6 +618,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                                     mem_refs[s.skill - data.len()].skill.clone()
                                 };
                                 owners.push(name);
+                                opened_now.push(r.code);
                             }
                             r.code
                         })
@@ -616,6 +636,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                         .collect(),
                 }),
             };
+            train_new_slots(&mut opt, &policy, &*strategy, m, &opened_now)?;
             let (grads, p) =
                 batch_grads(&policy, &opt, samples, codes.as_deref(), opts.threads, &*strategy, teacher.as_ref())?;
             let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
@@ -657,7 +678,8 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                         stage: m,
                         skills: st.skills.clone(),
                         iterations: st.iterations,
-                        trainable_params,
+                        // at the stage's end: with any slot that opened during it
+                        trainable_params: opt.trainable(),
                         total_params,
                         seconds,
                         final_loss: last_loss,
@@ -696,4 +718,46 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         state.stage_done = false;
     }
     Ok(RunSummary { finished: true, stages: summaries })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::data::synthetic_samples;
+
+    #[test]
+    fn a_slot_opened_mid_stage_trains_in_that_stage() {
+        let cfg = crate::config::setting::load_model("tiny").unwrap();
+        let mut policy = Policy::new(&cfg, true, 0).unwrap();
+        let strategy = crate::strategy::nbagent::NbAgent { lambda: 0.2, tau: 2.0 };
+        let bank = policy.bank.as_mut().unwrap();
+        let mut l = vec![0.0f32; cfg.lang_dim];
+        l[0] = 1.0;
+        assert!(bank.learn(&l, 0).opened);
+        let bank = policy.bank.clone();
+        let mut opt =
+            Lamb::new(&policy.map, LambConfig::default(), &|n| strategy.trainable(n, 0, bank.as_ref())).unwrap();
+        // mid-stage, an instruction orthogonal to every key opens slot 1
+        let mut l2 = vec![0.0f32; cfg.lang_dim];
+        l2[1] = 1.0;
+        let r = policy.bank.as_mut().unwrap().learn(&l2, 0);
+        assert!(r.opened && r.code == 1);
+        let held = |opt: &Lamb| opt.params.iter().filter(|p| Group::of(&p.0) == Group::Slot(1)).count();
+        assert_eq!(held(&opt), 0);
+        train_new_slots(&mut opt, &policy, &strategy, 0, &[1]).unwrap();
+        assert!(held(&opt) > 0);
+        // one step on samples routed to it moves its latents
+        let get = |p: &Policy| {
+            p.map.data().lock().unwrap()["sep.latents.1"].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let before = get(&policy);
+        let samples = synthetic_samples(cfg.grid, cfg.lang_len, 2);
+        let (grads, _) = batch_grads(&policy, &opt, samples, Some(&[1, 1]), 1, &strategy, None).unwrap();
+        opt.step_with(&grads, 1e-2, 10.0).unwrap();
+        assert_ne!(before, get(&policy), "the new slot's latents did not train");
+        // a slot opened in an earlier stage is not added (it stays frozen)
+        let n = opt.params.len();
+        train_new_slots(&mut opt, &policy, &strategy, 1, &[0]).unwrap();
+        assert_eq!(opt.params.len(), n);
+    }
 }
