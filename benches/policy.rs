@@ -11,6 +11,8 @@
 //!
 //! Also times one forward pass of the paper-size model (100^3, 2048 x 512 latents, depth 6).
 
+mod common;
+
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use nbagent::config::setting::load_model;
 use nbagent::model::policy::Policy;
@@ -68,19 +70,9 @@ fn train_step(c: &mut Criterion) {
 /// The tabletop scene (table, gripper, 20 objects) as the front camera sees it, voxelised into
 /// the workspace's `n`^3 grid (at 32^3, 1,133 of 32,768 voxels occupied).
 fn scene_grid(n: usize) -> Vec<f32> {
-    use nbagent::config::SimConfig;
-    use nbagent::sim::{scene, CameraRig, Frame, Renderer, World};
-    let cfg = SimConfig::default_preset();
-    let mut world = World::new(&cfg);
-    scene::lookup("tabletop")
-        .expect("tabletop scene")
-        .build_into(&mut world, &mut nbagent::util::rng_for(0, "bench"), 0, 60)
-        .expect("builds");
-    let rig = CameraRig::from_config(&cfg.cameras);
-    let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
-    Renderer::new().render(&world, &rig.front, &mut frame);
+    let (points, rgb) = common::front_cloud();
     let mut grid = nbagent::voxel::VoxelGrid::new(nbagent::voxel::GridSpec::rlbench(n).expect("grid"));
-    let out = grid.voxelize(&rig.front.world_points(&frame), &frame.rgb).expect("voxelizes").to_vec();
+    let out = grid.voxelize(&points, &rgb).expect("voxelizes").to_vec();
     eprintln!("scene grid: {} of {} voxels occupied", grid.occupied(), n * n * n);
     out
 }

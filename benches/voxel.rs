@@ -3,21 +3,11 @@
 //! 2.7 ms into 32^3 and 3.9 ms into 100^3 on this machine.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use nbagent::config::SimConfig;
-use nbagent::sim::{scene, CameraRig, Frame, Renderer, World};
+mod common;
+
+use common::front_cloud;
 use nbagent::voxel::{GridSpec, VoxelGrid};
 use std::hint::black_box;
-
-fn front_cloud() -> (Vec<[f32; 3]>, Vec<u8>) {
-    let cfg = SimConfig::default_preset();
-    let mut world = World::new(&cfg);
-    let spec = scene::lookup("tabletop").expect("tabletop scene");
-    spec.build_into(&mut world, &mut nbagent::util::rng_for(0, "bench"), 0, 60).expect("builds");
-    let rig = CameraRig::from_config(&cfg.cameras);
-    let mut frame = Frame::new(cfg.cameras.width, cfg.cameras.height);
-    Renderer::new().render(&world, &rig.front, &mut frame);
-    (rig.front.world_points(&frame), frame.rgb.clone())
-}
 
 fn voxelize(c: &mut Criterion) {
     let (points, rgb) = front_cloud();

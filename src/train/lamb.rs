@@ -38,16 +38,13 @@ pub struct Lamb {
 impl Lamb {
     /// Optimise the variables of `map` whose names pass `trainable` (frozen parts are left out).
     pub fn new(map: &VarMap, cfg: LambConfig, trainable: &dyn Fn(&str) -> bool) -> Result<Lamb> {
-        let data = map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
-        let mut params = Vec::new();
-        let frozen = data.iter().filter(|(n, _)| !trainable(n)).map(|(_, v)| v.as_tensor().id()).collect();
-        for (name, var) in data.iter().filter(|(n, _)| trainable(n)) {
-            // two tensors, not two handles of one: the fused step writes each in place
-            let (m, v) = (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
-            params.push((name.clone(), var.clone(), m, v));
-        }
-        params.sort_by(|a, b| a.0.cmp(&b.0));
-        Ok(Lamb { cfg, params, steps: 0, threads: 1, frozen })
+        let frozen = {
+            let data = map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
+            data.values().map(|v| v.as_tensor().id()).collect()
+        };
+        let mut opt = Lamb { cfg, params: Vec::new(), steps: 0, threads: 1, frozen };
+        opt.extend(map, trainable)?;
+        Ok(opt)
     }
 
     /// Start optimising the variables of `map` that pass `add` and are not held yet (zero
@@ -56,11 +53,12 @@ impl Lamb {
         let data = map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
         let mut added = 0;
         for (name, var) in data.iter().filter(|(n, _)| add(n)) {
-            if self.params.iter().any(|p| &p.0 == name) {
+            // held exactly when not frozen
+            if !self.frozen.remove(&var.as_tensor().id()) {
                 continue;
             }
+            // two tensors, not two handles of one: the fused step writes each in place
             let (m, v) = (var.as_tensor().zeros_like()?, var.as_tensor().zeros_like()?);
-            self.frozen.remove(&var.as_tensor().id());
             self.params.push((name.clone(), var.clone(), m, v));
             added += 1;
         }
