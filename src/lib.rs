@@ -9,6 +9,7 @@ pub mod data;
 pub mod eval;
 pub mod lang;
 pub mod model;
+pub mod provenance;
 pub mod sim;
 pub mod strategy;
 pub mod train;

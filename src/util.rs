@@ -35,6 +35,19 @@ pub fn tune_allocator() {
     }
 }
 
+/// Seconds as `1h02m03s`, `2m03s` or `3s` (progress lines and summaries).
+pub fn hms(secs: f64) -> String {
+    let t = if secs.is_finite() { secs.max(0.0).round() as u64 } else { 0 };
+    let (h, m, s) = (t / 3600, t / 60 % 60, t % 60);
+    if h > 0 {
+        format!("{h}h{m:02}m{s:02}s")
+    } else if m > 0 {
+        format!("{m}m{s:02}s")
+    } else {
+        format!("{s}s")
+    }
+}
+
 /// Write `bytes` to `path` atomically: a temporary file in the same directory, fsync, rename.
 /// A reader never sees a half-written file, and an existing file is only replaced whole.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
@@ -66,6 +79,14 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert_ne!(a, d);
+    }
+
+    #[test]
+    fn hms_reads_as_a_duration() {
+        assert_eq!(hms(3.4), "3s");
+        assert_eq!(hms(123.0), "2m03s");
+        assert_eq!(hms(3723.0), "1h02m03s");
+        assert_eq!(hms(f64::NAN), "0s");
     }
 
     #[test]

@@ -182,17 +182,31 @@ pub struct ReportArgs {
     /// Run directories (each with results.json).
     #[arg(long, num_args = 1.., required = true)]
     pub runs: Vec<PathBuf>,
-    /// Where to write report.md and report.csv.
+    /// Where to write report.md, report.csv (a row per run) and episodes.csv (every episode).
     #[arg(long, default_value = "runs/report")]
     pub out: PathBuf,
+    /// Print each method's paired difference against this one (e.g. er), per seed.
+    #[arg(long)]
+    pub against: Option<String>,
 }
 
 pub fn report(a: ReportArgs) -> Result<i32> {
     let runs: Vec<Results> = a.runs.iter().map(|r| Results::read(&r.join("results.json"))).collect::<Result<_>>()?;
-    let (md, csv) = comparison(&runs);
+    if let Some(b) = &a.against {
+        if !runs.iter().any(|r| &r.method == b) {
+            let mut have: Vec<&str> = runs.iter().map(|r| r.method.as_str()).collect();
+            have.sort();
+            have.dedup();
+            bail!("--against {b:?}: no run of that method among --runs (they hold {})", have.join(", "));
+        }
+    }
+    let (md, csv) = comparison(&runs, a.against.as_deref());
+    let episodes: String =
+        std::iter::once(Results::EPISODES_HEADER.to_string()).chain(runs.iter().map(|r| r.episodes_csv())).collect();
     std::fs::create_dir_all(&a.out).with_context(|| format!("cannot create {}", a.out.display()))?;
     crate::util::write_atomic(&a.out.join("report.md"), md.as_bytes())?;
     crate::util::write_atomic(&a.out.join("report.csv"), csv.as_bytes())?;
+    crate::util::write_atomic(&a.out.join("episodes.csv"), episodes.as_bytes())?;
     print!("{md}");
     println!("written: {}", a.out.display());
     Ok(0)

@@ -4,6 +4,7 @@
 mod demos;
 mod eval;
 mod render;
+mod sweep;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -23,6 +24,9 @@ pub enum Command {
     Demos(demos::DemosArgs),
     /// Train a setting's stages (e.g. `--setting kitchen-joint`), with checkpoints and --resume.
     Train(train::TrainArgs),
+    /// Settings x orders x seeds x methods: every run trained (finished ones skipped, unfinished
+    /// ones resumed), e.g. `--settings kitchen-5-1 --methods er,nbagent --seeds 0,1,2`.
+    Sweep(sweep::SweepArgs),
     /// Re-evaluate a run (every stage) or one checkpoint in closed loop; optional GIFs.
     Eval(eval::EvalArgs),
     /// The paper's metrics (Base/Novel/All/Avg/For) of a success matrix CSV.
@@ -61,6 +65,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Render(a) => render::run(a),
         Command::Demos(a) => demos::run(a),
         Command::Train(a) => train::run(a),
+        Command::Sweep(a) => sweep::run(a),
         Command::Eval(a) => eval::run(a),
         Command::Metrics(a) => eval::metrics(a),
         Command::Report(a) => eval::report(a),

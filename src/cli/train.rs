@@ -56,13 +56,21 @@ pub struct TrainArgs {
     pub stop_after: Option<u64>,
 }
 
-pub fn run(a: TrainArgs) -> Result<i32> {
-    crate::util::set_compute_threads(a.threads);
-    let mut setting = Setting::load(&a.setting)?;
-    if let Some(o) = a.order {
-        setting = setting.with_order(o, std::path::Path::new(&a.setting))?;
+/// The setting a `train` (or one run of a `sweep`) trains: the preset or file, then the flags
+/// that override it, each checked by name.
+pub fn build_setting(
+    name: &str,
+    method: Option<&str>,
+    order: Option<usize>,
+    seed: Option<u64>,
+    iterations: Option<u64>,
+    eval_episodes: Option<usize>,
+) -> Result<Setting> {
+    let mut setting = Setting::load(name)?;
+    if let Some(o) = order {
+        setting = setting.with_order(o, std::path::Path::new(name))?;
     }
-    if let Some(m) = &a.method {
+    if let Some(m) = method {
         setting.method = crate::config::setting::Method::parse(m)
             .ok_or_else(|| anyhow::anyhow!("--method {m:?}: one of joint, ft, er, lwf, nbagent"))?;
         if setting.method == crate::config::setting::Method::Joint && setting.stages.len() != 1 {
@@ -71,25 +79,41 @@ pub fn run(a: TrainArgs) -> Result<i32> {
             );
         }
     }
-    if let Some(n) = a.eval_episodes {
+    if let Some(n) = eval_episodes {
         if n == 0 {
             anyhow::bail!("--eval-episodes 0: give at least 1");
         }
         setting.eval.episodes = n;
     }
-    let sim = crate::config::SimConfig::load(a.sim_config.as_deref())?;
-    if let Some(n) = a.iterations {
+    if let Some(n) = iterations {
         if n == 0 {
             anyhow::bail!("--iterations 0: give at least 1");
         }
         setting.stages.iter_mut().for_each(|s| s.iterations = n);
     }
-    if let Some(s) = a.seed {
+    if let Some(s) = seed {
         setting.seed = s;
     }
-    let run_dir = a.run.clone().unwrap_or_else(|| {
-        PathBuf::from("runs").join(format!("{}-{}-seed{}", setting.name, setting.method.name(), setting.seed))
-    });
+    Ok(setting)
+}
+
+/// `runs/<setting>-<method>-seed<seed>`, with `-order<o>` for task orders other than the first.
+pub fn default_run_dir(root: &std::path::Path, setting: &Setting) -> PathBuf {
+    let order = if setting.order == 1 { String::new() } else { format!("-order{}", setting.order) };
+    root.join(format!("{}-{}-seed{}{order}", setting.name, setting.method.name(), setting.seed))
+}
+
+pub fn run(a: TrainArgs) -> Result<i32> {
+    if a.threads == 0 {
+        anyhow::bail!("--threads 0: give at least 1");
+    }
+    crate::util::set_compute_threads(a.threads);
+    let setting = build_setting(&a.setting, a.method.as_deref(), a.order, a.seed, a.iterations, a.eval_episodes)?;
+    let sim = crate::config::SimConfig::load(a.sim_config.as_deref())?;
+    let run_dir = a.run.clone().unwrap_or_else(|| default_run_dir(std::path::Path::new("runs"), &setting));
+    if a.resume && !run_dir.join("setting.json").is_file() {
+        anyhow::bail!("--resume: {} is not a run directory (no setting.json)", run_dir.display());
+    }
     if !a.no_record {
         record_missing(&setting, &a.data, a.threads)?;
     }
@@ -101,6 +125,7 @@ pub fn run(a: TrainArgs) -> Result<i32> {
         resume: a.resume,
         stop_after: a.stop_after,
         progress: true,
+        label: String::new(),
         sim,
         evaluate: !a.no_eval,
     };
@@ -123,7 +148,7 @@ pub fn run(a: TrainArgs) -> Result<i32> {
 }
 
 /// Record the training demos of every skill of `setting` that has fewer than it needs.
-fn record_missing(setting: &Setting, data: &std::path::Path, threads: usize) -> Result<()> {
+pub fn record_missing(setting: &Setting, data: &std::path::Path, threads: usize) -> Result<()> {
     let mut by_suite: std::collections::BTreeMap<&'static str, Vec<String>> = Default::default();
     for sk in setting.skills_in_order() {
         // too few files, or a first file this build does not read (another format version:

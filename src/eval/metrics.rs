@@ -33,6 +33,23 @@ pub struct Metrics {
     pub forgetting_per_stage: Vec<Option<f64>>,
 }
 
+/// Transfer metrics of the same matrix, per skill (skill i learned in stage k_i, M the last
+/// stage; LIBERO's definitions, with one evaluation at each stage's end and skills in place of
+/// LIBERO's one-task stages):
+/// - FWT = mean_i I[k_i][i], the success right after learning;
+/// - NBT = mean_i mean_{t > k_i} (I[k_i][i] - I[t][i]) over skills learned before the last stage
+///   (LIBERO's negative backward transfer: higher is more forgetting);
+/// - AUC = mean_i (I[k_i][i] + sum_{t > k_i} I[t][i]) / (M - k_i + 1);
+/// - BWT = mean_i (I[M][i] - I[k_i][i]) over skills learned before the last stage (GEM's backward
+///   transfer: negative is forgetting).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct Transfer {
+    pub fwt: f64,
+    pub nbt: Option<f64>,
+    pub auc: f64,
+    pub bwt: Option<f64>,
+}
+
 fn mean(v: impl Iterator<Item = f64>) -> Option<f64> {
     let (s, n) = v.fold((0.0, 0usize), |(s, n), x| (s + x, n + 1));
     (n > 0).then(|| s / n as f64)
@@ -68,6 +85,48 @@ impl Matrix {
 
     fn all_at(&self, m: usize) -> f64 {
         mean((0..self.skills.len()).filter(|&i| self.stage_of[i] <= m).map(|i| self.rows[m][i])).unwrap_or(f64::NAN)
+    }
+
+    /// The matrix as it stands after stage `m`: rows `0..=m` and the skills learned by then (the
+    /// metrics of an unfinished run are this matrix's).
+    pub fn learned_by(&self, m: usize) -> Matrix {
+        let keep: Vec<usize> = (0..self.skills.len()).filter(|&i| self.stage_of[i] <= m).collect();
+        Matrix {
+            skills: keep.iter().map(|&i| self.skills[i].clone()).collect(),
+            stage_of: keep.iter().map(|&i| self.stage_of[i]).collect(),
+            rows: self.rows.iter().take(m + 1).map(|r| keep.iter().map(|&i| r[i]).collect()).collect(),
+        }
+    }
+
+    /// FWT, NBT, AUC and BWT (see [`Transfer`]); `None` unless every stage's row holds every
+    /// skill learned by then.
+    pub fn transfer(&self) -> Option<Transfer> {
+        self.check().ok()?;
+        let last = self.stages() - 1;
+        if self.stage_of.iter().any(|&k| k > last) {
+            return None;
+        }
+        let at = |m: usize, i: usize| Some(self.rows[m][i]).filter(|v| v.is_finite());
+        let n = self.skills.len();
+        let mut fwt = Vec::with_capacity(n);
+        let (mut nbt, mut auc, mut bwt) = (Vec::new(), Vec::new(), Vec::new());
+        for i in 0..n {
+            let k = self.stage_of[i];
+            let first = at(k, i)?;
+            let later: Vec<f64> = (k + 1..=last).map(|m| at(m, i)).collect::<Option<_>>()?;
+            fwt.push(first);
+            auc.push((first + later.iter().sum::<f64>()) / (later.len() + 1) as f64);
+            if let Some(&fin) = later.last() {
+                nbt.push(later.iter().map(|x| first - x).sum::<f64>() / later.len() as f64);
+                bwt.push(fin - first);
+            }
+        }
+        Some(Transfer {
+            fwt: mean(fwt.into_iter())?,
+            nbt: mean(nbt.into_iter()),
+            auc: mean(auc.into_iter())?,
+            bwt: mean(bwt.into_iter()),
+        })
     }
 
     pub fn metrics(&self) -> Result<Metrics> {
@@ -222,10 +281,39 @@ mod tests {
         // F: a max(80,50)-40 = 40; b max(60,70)-20 = 50; c 90-30 = 60; d not counted
         assert_eq!(x.forgetting, Some(50.0));
         assert_eq!(x.forgetting_per_stage[1], Some((30.0 + (-10.0)) / 2.0));
+        // FWT: a 80, b 60, c 90, d 100 -> 82.5; BWT: a 40-80, b 20-60, c 30-90 -> -140/3;
+        // NBT: a ((80-50)+(80-40))/2 = 35, b ((60-70)+(60-20))/2 = 15, c 90-30 = 60 -> 110/3;
+        // AUC: a (80+50+40)/3, b (60+70+20)/3, c (90+30)/2, d 100
+        let t = m.transfer().unwrap();
+        assert_eq!(t.fwt, 82.5);
+        assert!((t.bwt.unwrap() + 140.0 / 3.0).abs() < 1e-12);
+        assert!((t.nbt.unwrap() - 110.0 / 3.0).abs() < 1e-12);
+        let auc = (170.0 / 3.0 + 150.0 / 3.0 + 60.0 + 100.0) / 4.0;
+        assert!((t.auc - auc).abs() < 1e-12);
         // CSV round trip
         let back = Matrix::from_csv(&m.to_csv(), 2, Path::new("m.csv")).unwrap();
         assert_eq!(back.stage_of, m.stage_of);
         assert_eq!(back.metrics().unwrap().forgetting, Some(50.0));
+    }
+
+    /// After stage 2 of a run whose later skills are evaluated too, the metrics are over the
+    /// skills learned so far: not-yet-learned skills count neither in All nor in Novel.
+    #[test]
+    fn an_unfinished_run_reports_its_last_finished_stage() {
+        let m = Matrix {
+            skills: vec!["a".into(), "b".into(), "c".into(), "d".into()],
+            stage_of: vec![0, 0, 1, 2],
+            rows: vec![vec![80.0, 60.0, 0.0, 4.0], vec![50.0, 70.0, 90.0, 0.0]],
+        };
+        let sub = m.learned_by(1);
+        assert_eq!(sub.skills, vec!["a", "b", "c"]);
+        let x = sub.metrics().unwrap();
+        assert_eq!(x.all, (50.0 + 70.0 + 90.0) / 3.0);
+        assert_eq!(x.novel, Some(90.0));
+        assert_eq!(x.base, 60.0);
+        // F after stage 2: a 80-50 = 30, b 60-70 = -10
+        assert_eq!(x.forgetting, Some(10.0));
+        assert_eq!(x.avg, Some((70.0 + 70.0) / 2.0));
     }
 
     #[test]

@@ -8,6 +8,7 @@
 
 pub mod metrics;
 pub mod report;
+pub mod stats;
 
 use crate::config::setting::Routing;
 use crate::config::SimConfig;

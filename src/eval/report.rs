@@ -2,12 +2,17 @@
 //! the cross-run comparison table of `nbagent report`.
 
 use super::metrics::{round1, Matrix, Metrics};
+use super::stats::{paired, Estimate};
 use super::SkillEval;
 use anyhow::{Context, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
 pub const RESULTS_FORMAT: &str = "nbagent-results-1";
+
+fn one() -> usize {
+    1
+}
 
 /// The paper's compute table for one run.
 #[derive(Debug, Clone, Default, Serialize, Deserialize, PartialEq)]
@@ -30,6 +35,9 @@ pub struct Results {
     pub setting: String,
     pub method: String,
     pub seed: u64,
+    /// Task order (1 = the paper's IDs).
+    #[serde(default = "one")]
+    pub order: usize,
     pub matrix: Matrix,
     pub metrics: Metrics,
     /// Evaluations after every stage (the episodes' outcomes included).
@@ -39,9 +47,22 @@ pub struct Results {
     /// for that skill (SEP only).
     #[serde(default)]
     pub routing_accuracy: Option<f64>,
+    /// The commit, CPU, SIMD level and threads of each process that trained the run (one entry
+    /// unless it was resumed elsewhere); empty in results written before this was recorded.
+    #[serde(default)]
+    pub provenance: Vec<crate::provenance::Provenance>,
+    /// The setting's stages; the run is unfinished while the matrix has fewer rows (its metrics
+    /// are then those of its last finished stage). 0 in results written before this was recorded.
+    #[serde(default)]
+    pub stages_total: usize,
 }
 
 impl Results {
+    /// Every stage trained and evaluated.
+    pub fn finished(&self) -> bool {
+        self.stages_total == 0 || self.matrix.rows.len() >= self.stages_total
+    }
+
     pub fn read(path: &Path) -> Result<Results> {
         let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
         let r: Results =
@@ -56,6 +77,14 @@ impl Results {
         let m = &self.metrics;
         let f = |x: Option<f64>| x.map(|v| format!("{:.1}", round1(v))).unwrap_or_else(|| "-".into());
         let mut s = format!("# {} / {} (seed {})\n\n", self.setting, self.method, self.seed);
+        if !self.finished() {
+            s.push_str(&format!(
+                "Unfinished: {} of {} stages; the metrics are those after stage {}, over the skills learned by then.\n\n",
+                self.matrix.rows.len(),
+                self.stages_total,
+                self.matrix.rows.len()
+            ));
+        }
         s.push_str("| Base | Novel | All | Avg | For |\n|---|---|---|---|---|\n");
         s.push_str(&format!(
             "| {:.1} | {} | {:.1} | {} | {} |\n\n",
@@ -97,11 +126,51 @@ impl Results {
         s
     }
 
-    /// Write results.json, matrix.csv, metrics.md and the two plots into `dir`.
+    /// The header of [`Results::episodes_csv`].
+    pub const EPISODES_HEADER: &'static str =
+        "setting,method,order,seed,stage,skill,episode,scene_seed,variation,success,actions,failure,slot,instruction\n";
+
+    /// Every evaluated episode, one CSV row each (no header): after which stage (1-based), which
+    /// skill and test episode, whether it succeeded, the actions taken, why it failed (an action
+    /// the executor refused, or no success within the actions taken) and the SEP slot.
+    pub fn episodes_csv(&self) -> String {
+        let mut s = String::new();
+        for (m, row) in self.evals.iter().enumerate() {
+            for ev in row {
+                for (e, o) in ev.episodes.iter().enumerate() {
+                    let failure = match (&o.error, o.success) {
+                        (_, true) => String::new(),
+                        (Some(err), false) => csv_field(err),
+                        (None, false) => format!("not done after {} action(s)", o.actions),
+                    };
+                    s.push_str(&format!(
+                        "{},{},{},{},{},{},{e},{},{},{},{},{failure},{},{}\n",
+                        self.setting,
+                        self.method,
+                        self.order.max(1),
+                        self.seed,
+                        m + 1,
+                        ev.skill,
+                        o.seed,
+                        o.variation,
+                        u8::from(o.success),
+                        o.actions,
+                        o.slot.map(|h| h.to_string()).unwrap_or_default(),
+                        csv_field(&o.instruction)
+                    ));
+                }
+            }
+        }
+        s
+    }
+
+    /// Write results.json, matrix.csv, metrics.md, episodes.csv and the two plots into `dir`.
     pub fn write(&self, dir: &Path) -> Result<()> {
         crate::util::write_atomic(&dir.join("results.json"), &serde_json::to_vec_pretty(self)?)?;
         crate::util::write_atomic(&dir.join("matrix.csv"), self.matrix.to_csv().as_bytes())?;
         crate::util::write_atomic(&dir.join("metrics.md"), self.metrics_markdown().as_bytes())?;
+        let episodes = format!("{}{}", Self::EPISODES_HEADER, self.episodes_csv());
+        crate::util::write_atomic(&dir.join("episodes.csv"), episodes.as_bytes())?;
         heat_map(&self.matrix, &dir.join("matrix.png"))?;
         stage_plot(&self.metrics, &dir.join("stages.png"))?;
         Ok(())
@@ -217,79 +286,264 @@ pub fn compute_table(runs: &[Results]) -> String {
     md
 }
 
-/// The paper's comparison table over runs: one row per method, one column group per setting
-/// (Base / Novel / All / Avg / For), and the per-skill table of each run's last stage.
-pub fn comparison(runs: &[Results]) -> (String, String) {
-    let mut settings: Vec<String> = runs.iter().map(|r| r.setting.clone()).collect();
+/// Methods in the paper's table order; others follow, by name.
+const METHOD_ORDER: &[&str] =
+    &["ft", "er", "lwf", "icarl", "podnet", "clora", "m2distill", "nbagent", "joint", "gnfactor"];
+
+fn method_rank(m: &str) -> (usize, String) {
+    (METHOD_ORDER.iter().position(|x| *x == m).unwrap_or(METHOD_ORDER.len()), m.to_string())
+}
+
+/// A setting as the tables name it: `kitchen-5-1`, or `kitchen-5-1 order 2`.
+fn setting_label(r: &Results) -> String {
+    if r.order <= 1 {
+        r.setting.clone()
+    } else {
+        format!("{} order {}", r.setting, r.order)
+    }
+}
+
+/// The five paper metrics and the four transfer metrics of one run, by name.
+fn metric_values(r: &Results) -> [(&'static str, Option<f64>); 9] {
+    let m = &r.metrics;
+    let t = r.matrix.transfer();
+    [
+        ("Base", Some(m.base)),
+        ("Novel", m.novel),
+        ("All", Some(m.all)),
+        ("Avg", m.avg),
+        ("For", m.forgetting),
+        ("FWT", t.map(|t| t.fwt)),
+        ("NBT", t.and_then(|t| t.nbt)),
+        ("AUC", t.map(|t| t.auc)),
+        ("BWT", t.and_then(|t| t.bwt)),
+    ]
+}
+
+const PAPER_METRICS: std::ops::Range<usize> = 0..5;
+const TRANSFER_METRICS: std::ops::Range<usize> = 5..9;
+
+/// The runs of one method on one setting (and task order): its seeds.
+struct Group<'a> {
+    setting: String,
+    method: String,
+    runs: Vec<&'a Results>,
+}
+
+impl Group<'_> {
+    /// Metric `k` over the seeds, with each seed's value for pairing.
+    fn values(&self, k: usize) -> Vec<(u64, f64)> {
+        self.runs.iter().filter_map(|r| metric_values(r)[k].1.map(|v| (r.seed, v))).collect()
+    }
+
+    fn estimate(&self, k: usize) -> Option<Estimate> {
+        let v: Vec<f64> = self.values(k).into_iter().map(|x| x.1).collect();
+        Estimate::of(&v)
+    }
+}
+
+/// The comparison over runs, as `nbagent report` prints it: per method and setting the mean
+/// and 95% t-interval over seeds of Base / Novel / All / Avg / For (the paper's metrics) and of
+/// FWT / NBT / AUC / BWT, the paired difference against `against` (e.g. "er") where given, which
+/// commit, CPU and SIMD level computed the runs, the compute table and the per-skill means.
+/// Unfinished runs are listed and left out of the means. Returns the markdown and a CSV of one
+/// row per run.
+pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
+    let (done, unfinished): (Vec<&Results>, Vec<&Results>) = runs.iter().partition(|r| r.finished());
+    let mut settings: Vec<String> = done.iter().map(|r| setting_label(r)).collect();
     settings.sort();
     settings.dedup();
-    let mut methods: Vec<String> = runs.iter().map(|r| r.method.clone()).collect();
-    methods.sort();
+    let mut methods: Vec<String> = done.iter().map(|r| r.method.clone()).collect();
+    methods.sort_by_key(|m| method_rank(m));
     methods.dedup();
-    let f = |x: Option<f64>| x.map(|v| format!("{:.1}", round1(v))).unwrap_or_else(|| "-".into());
-    let mut md = String::from("| method |");
-    let mut csv = String::from("method,setting,seed,base,novel,all,avg,for\n");
+    let mut gs: Vec<Group> = Vec::new();
     for s in &settings {
-        md.push_str(&format!(" {s} Base | Novel | All | Avg | For |"));
-    }
-    md.push_str("\n|---|");
-    md.push_str(&"---|".repeat(5 * settings.len()));
-    md.push('\n');
-    for m in &methods {
-        md.push_str(&format!("| {m} |"));
-        for s in &settings {
-            match runs.iter().find(|r| &r.method == m && &r.setting == s) {
-                Some(r) => {
-                    let x = &r.metrics;
-                    md.push_str(&format!(
-                        " {:.1} | {} | {:.1} | {} | {} |",
-                        round1(x.base),
-                        f(x.novel),
-                        round1(x.all),
-                        f(x.avg),
-                        f(x.forgetting)
-                    ));
-                }
-                None => md.push_str(&" - |".repeat(5)),
+        for m in &methods {
+            let mut rs: Vec<&Results> =
+                done.iter().copied().filter(|r| &setting_label(r) == s && &r.method == m).collect();
+            rs.sort_by_key(|r| r.seed);
+            if !rs.is_empty() {
+                gs.push(Group { setting: s.clone(), method: m.clone(), runs: rs });
             }
         }
+    }
+    let find = |s: &str, m: &str| gs.iter().find(|g| g.setting == s && g.method == m);
+    let cell = |e: Option<Estimate>| e.map(|e| e.show()).unwrap_or_else(|| "-".into());
+    let mut md = String::from(
+        "Mean ± half-width of the 95% interval over seeds (Student's t with n-1 degrees of freedom; \
+         one seed: the mean alone); n = seeds.\n\n",
+    );
+    let table = |md: &mut String, range: std::ops::Range<usize>| {
+        let names: Vec<&str> = range.clone().map(|k| metric_values(done[0])[k].0).collect();
+        md.push_str("| method |");
+        for s in &settings {
+            for (j, nm) in names.iter().enumerate() {
+                md.push_str(&if j == 0 { format!(" {s} {nm} |") } else { format!(" {nm} |") });
+            }
+            md.push_str(" n |");
+        }
+        md.push_str("\n|---|");
+        md.push_str(&"---|".repeat((names.len() + 1) * settings.len()));
         md.push('\n');
+        for m in &methods {
+            md.push_str(&format!("| {m} |"));
+            for s in &settings {
+                match find(s, m) {
+                    Some(g) => {
+                        for k in range.clone() {
+                            md.push_str(&format!(" {} |", cell(g.estimate(k))));
+                        }
+                        md.push_str(&format!(" {} |", g.runs.len()));
+                    }
+                    None => md.push_str(&" - |".repeat(names.len() + 1)),
+                }
+            }
+            md.push('\n');
+        }
+    };
+    if done.is_empty() {
+        md.push_str("No finished run.\n");
+    } else {
+        table(&mut md, PAPER_METRICS);
+        md.push_str(
+            "\nTransfer (LIBERO's FWT, NBT, AUC and GEM's BWT over the same matrices; per skill, \
+             see `eval::metrics::Transfer`):\n\n",
+        );
+        table(&mut md, TRANSFER_METRICS);
     }
-    for r in runs {
-        let x = &r.metrics;
-        csv.push_str(&format!(
-            "{},{},{},{:.2},{},{:.2},{},{}\n",
-            r.method,
-            r.setting,
-            r.seed,
-            x.base,
-            x.novel.map(|v| format!("{v:.2}")).unwrap_or_default(),
-            x.all,
-            x.avg.map(|v| format!("{v:.2}")).unwrap_or_default(),
-            x.forgetting.map(|v| format!("{v:.2}")).unwrap_or_default()
+    if let Some(base) = against {
+        md.push_str(&format!(
+            "\nPaired difference against {base} (method minus {base}, per seed; the test episodes are the \
+             same scenes for every method and seed): mean [95% interval]; * where the interval excludes 0.\n\n\
+             | method | setting | Base | Novel | All | Avg | For | pairs |\n|---|---|---|---|---|---|---|---|\n"
         ));
+        let mut any = false;
+        for s in &settings {
+            let Some(b) = find(s, base) else { continue };
+            for m in methods.iter().filter(|m| *m != base) {
+                let Some(g) = find(s, m) else { continue };
+                any = true;
+                md.push_str(&format!("| {m} | {s} |"));
+                let mut pairs = 0;
+                for k in PAPER_METRICS {
+                    match paired(&g.values(k), &b.values(k)) {
+                        Some(d) => {
+                            pairs = pairs.max(d.n);
+                            let star = if d.excludes_zero() { " *" } else { "" };
+                            md.push_str(&format!(" {}{star} |", d.show_diff()));
+                        }
+                        None => md.push_str(" - |"),
+                    }
+                }
+                md.push_str(&format!(" {pairs} |\n"));
+            }
+        }
+        if !any {
+            md.push_str(&format!("(no finished run of {base} to pair with)\n"));
+        }
     }
-    md.push_str(&compute_table(runs));
-    md.push_str("\nPer skill, after the last stage (success %):\n\n");
+    if !unfinished.is_empty() {
+        md.push_str(
+            "\nUnfinished runs (left out of the tables; their metrics are those of their last finished stage):\n\n",
+        );
+        for r in &unfinished {
+            md.push_str(&format!(
+                "- {} / {} seed {}: {} of {} stages, All {:.1}\n",
+                setting_label(r),
+                r.method,
+                r.seed,
+                r.matrix.rows.len(),
+                r.stages_total,
+                r.metrics.all
+            ));
+        }
+    }
+    md.push_str(&provenance_note(runs));
+    let done_owned: Vec<Results> = done.iter().map(|r| (*r).clone()).collect();
+    md.push_str(&compute_table(&done_owned));
+    md.push_str("\nPer skill, after the last stage (success %, mean over seeds):\n\n");
     for s in &settings {
-        let rs: Vec<&Results> = runs.iter().filter(|r| &r.setting == s).collect();
-        let Some(first) = rs.first() else { continue };
-        md.push_str(&format!("{s}:\n\n| method |"));
+        let rs: Vec<&Group> = gs.iter().filter(|g| &g.setting == s).collect();
+        let Some(first) = rs.first().map(|g| g.runs[0]) else { continue };
+        md.push_str(&format!("{s}:\n\n| method | n |"));
         for sk in &first.matrix.skills {
             md.push_str(&format!(" {sk} |"));
         }
-        md.push_str("\n|---|");
+        md.push_str("\n|---|---|");
         md.push_str(&"---|".repeat(first.matrix.skills.len()));
         md.push('\n');
-        for r in rs {
-            md.push_str(&format!("| {} |", r.method));
-            let last = r.matrix.rows.last().cloned().unwrap_or_default();
-            for v in last {
-                md.push_str(&format!(" {v:.1} |"));
+        for g in rs {
+            md.push_str(&format!("| {} | {} |", g.method, g.runs.len()));
+            for (i, sk) in first.matrix.skills.iter().enumerate() {
+                let v: Vec<f64> = g
+                    .runs
+                    .iter()
+                    .filter_map(|r| {
+                        let j = r.matrix.skills.iter().position(|x| x == sk).unwrap_or(i);
+                        r.matrix.rows.last().and_then(|row| row.get(j).copied())
+                    })
+                    .collect();
+                md.push_str(&format!(" {} |", cell(Estimate::of(&v).map(|e| Estimate { half: None, ..e }))));
             }
             md.push('\n');
         }
         md.push('\n');
     }
+    let mut csv = String::from(
+        "method,setting,order,seed,finished,base,novel,all,avg,for,fwt,nbt,auc,bwt,commit,cpu,simd,threads\n",
+    );
+    let opt = |x: Option<f64>| x.map(|v| format!("{v:.2}")).unwrap_or_default();
+    for r in runs {
+        let v = metric_values(r);
+        let p = r.provenance.first();
+        csv.push_str(&format!(
+            "{},{},{},{},{},{},{},{},{}\n",
+            r.method,
+            r.setting,
+            r.order.max(1),
+            r.seed,
+            r.finished(),
+            v.iter().map(|(_, x)| opt(*x)).collect::<Vec<_>>().join(","),
+            p.map(|p| p.commit.clone()).unwrap_or_default(),
+            p.map(|p| csv_field(&p.cpu)).unwrap_or_default(),
+            p.map(|p| format!("{},{}", p.simd, p.threads)).unwrap_or_else(|| ",".into()),
+        ));
+    }
     (md, csv)
+}
+
+/// Which commit, CPU, SIMD level and thread count computed the runs: one line when all agree,
+/// each run's otherwise (other kernels give other bits for the same seed).
+fn provenance_note(runs: &[Results]) -> String {
+    let desc = |r: &Results| {
+        if r.provenance.is_empty() {
+            "not recorded".to_string()
+        } else {
+            r.provenance.iter().map(|p| p.describe()).collect::<Vec<_>>().join(", then ")
+        }
+    };
+    let mut all: Vec<String> = runs.iter().map(desc).collect();
+    all.sort();
+    all.dedup();
+    match all.len() {
+        0 => String::new(),
+        1 => format!("\nEvery run: {}.\n", all[0]),
+        _ => {
+            let mut s =
+                String::from("\nThe runs differ in where they were computed (commit on CPU (SIMD, threads)):\n\n");
+            for r in runs {
+                s.push_str(&format!("- {} / {} seed {}: {}\n", setting_label(r), r.method, r.seed, desc(r)));
+            }
+            s
+        }
+    }
+}
+
+/// A CSV field, quoted when it holds a comma, a quote or a line break.
+pub fn csv_field(s: &str) -> String {
+    if s.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", s.replace('"', "\"\""))
+    } else {
+        s.to_string()
+    }
 }

@@ -92,12 +92,43 @@ pub fn save(root: &Path, policy: &Policy, opt: &Lamb, state: &State) -> Result<P
     }
     std::fs::write(tmp.join("optimizer.safetensors"), safetensors_bytes(&moments)?)?;
     std::fs::write(tmp.join("state.json"), serde_json::to_vec_pretty(state)?)?;
-    if fin.exists() {
-        std::fs::remove_dir_all(&fin)?;
+    // an existing checkpoint of this name is moved aside, not deleted, until the new one is in
+    // place: a kill in between leaves one of the two whole (and the stale one is cleaned later)
+    let old = ck.join(format!(".{name}.trash-{}", std::process::id()));
+    let had = fin.exists();
+    if had {
+        std::fs::rename(&fin, &old)?;
     }
     std::fs::rename(&tmp, &fin)?;
+    if had {
+        std::fs::remove_dir_all(&old)?;
+    }
     crate::util::write_atomic(&ck.join("LATEST"), name.as_bytes())?;
     Ok(fin)
+}
+
+/// Remove what a killed process left in a run directory: half-written checkpoints
+/// (`checkpoints/.<name>.tmp-<pid>`), checkpoints moved aside (`.<name>.trash-<pid>`) and
+/// temporary files of atomic writes (`.<file>.<pid>.tmp`). One process trains a run at a time,
+/// so at its start every such entry is stale. Returns how many were removed.
+pub fn clean_stale(root: &Path) -> Result<usize> {
+    let mut n = 0;
+    for dir in [root.to_path_buf(), root.join("checkpoints")] {
+        let Ok(entries) = std::fs::read_dir(&dir) else { continue };
+        for e in entries.flatten() {
+            let name = e.file_name().to_string_lossy().into_owned();
+            let stale =
+                name.starts_with('.') && (name.contains(".tmp-") || name.contains(".trash-") || name.ends_with(".tmp"));
+            if !stale {
+                continue;
+            }
+            let p = e.path();
+            if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) }
+                .with_context(|| format!("cannot remove the stale {}", p.display()))?;
+            n += 1;
+        }
+    }
+    Ok(n)
 }
 
 /// The checkpoint LATEST names, if any.

@@ -24,6 +24,7 @@ use crate::lang::TextEncoder;
 use crate::model::perceiver::{q_loss_parts_soft, Group};
 use crate::model::policy::Policy;
 use crate::model::sep::Codes;
+use crate::provenance::Provenance;
 use crate::strategy::{for_method, LossInput, Strategy};
 use anyhow::{bail, Context, Result};
 use candle_core::Device;
@@ -41,6 +42,8 @@ pub struct RunOptions {
     /// Stop (as if killed) after this many iterations in this process: for tests of resume.
     pub stop_after: Option<u64>,
     pub progress: bool,
+    /// Printed before each progress line (a sweep's "run 2/6 kitchen-5-1 er seed 1").
+    pub label: String,
     pub sim: SimConfig,
     /// Closed-loop evaluation after every stage (off only for tests of the loop itself).
     pub evaluate: bool,
@@ -368,18 +371,14 @@ fn write_results(
     owners: &[String],
     sep: bool,
     eval_seconds: f64,
+    provenance: &[Provenance],
 ) -> Result<()> {
     if evals.is_empty() {
         return Ok(());
     }
     let matrix = matrix_of(setting, evals);
-    // a partial run: metrics over the stages done
-    let metrics = Matrix {
-        skills: matrix.skills.clone(),
-        stage_of: matrix.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(),
-        rows: matrix.rows.clone(),
-    };
-    let metrics = match metrics.metrics() {
+    // an unfinished run: the metrics of its last finished stage, over the skills learned by then
+    let metrics = match matrix.learned_by(evals.len() - 1).metrics() {
         Ok(m) => m,
         Err(e) => {
             eprintln!("no metrics yet: {e}");
@@ -414,6 +413,7 @@ fn write_results(
         setting: setting.name.clone(),
         method: setting.method.name().into(),
         seed: setting.seed,
+        order: setting.order,
         matrix,
         metrics,
         evals: evals.to_vec(),
@@ -427,6 +427,8 @@ fn write_results(
             memory_bytes: mem_bytes,
         },
         routing_accuracy,
+        provenance: provenance.to_vec(),
+        stages_total: setting.stages.len(),
     };
     r.write(root)
 }
@@ -467,10 +469,59 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             "run directory {} already holds a run: pass --resume to continue it, or choose another --run",
             root.display()
         );
+    }
+    // who computes this run: a resume on another thread count would give other bits (refused);
+    // on another CPU or SIMD level it goes on, recorded (the results name every machine)
+    let here = Provenance::current(opts.threads);
+    let prov_path = root.join("provenance.json");
+    let mut provenance: Vec<Provenance> = if opts.resume && prov_path.exists() {
+        let text =
+            std::fs::read_to_string(&prov_path).with_context(|| format!("cannot read {}", prov_path.display()))?;
+        serde_json::from_str(&text).with_context(|| format!("{}: not a provenance list", prov_path.display()))?
     } else {
+        Vec::new()
+    };
+    if let Some(first) = provenance.first() {
+        if first.threads != here.threads {
+            bail!(
+                "--resume: {} was trained with --threads {} and this is --threads {}: the same bits need the same \
+                 thread count (pass --threads {})",
+                root.display(),
+                first.threads,
+                here.threads,
+                first.threads
+            );
+        }
+        if !first.same_bits(&here) || first.cpu != here.cpu {
+            eprintln!(
+                "warning: {} was started as {} and continues as {}: its bits will differ from an uninterrupted run's",
+                root.display(),
+                first.describe(),
+                here.describe()
+            );
+        }
+    }
+    if provenance.last() != Some(&here) {
+        provenance.push(here);
+    }
+    if !opts.resume {
         std::fs::create_dir_all(root).with_context(|| format!("cannot create {}", root.display()))?;
         crate::util::write_atomic(&root.join("setting.json"), setting_json.as_bytes())?;
     }
+    // what a resume changes on disk (the log cut back to the checkpoint, a killed process's
+    // temporary files removed, this process recorded) waits until every file it loads has read
+    let mut pending_start: Option<(usize, u64)>;
+    let start_run = |truncate: Option<(usize, u64)>| -> Result<()> {
+        if let Some((st, it)) = truncate {
+            truncate_log(&root.join("train_log.jsonl"), st, it)?;
+        }
+        let stale = checkpoint::clean_stale(root)?;
+        if stale > 0 {
+            eprintln!("removed {stale} temporary file(s) a killed process left in {}", root.display());
+        }
+        crate::util::write_atomic(&prov_path, &serde_json::to_vec_pretty(&provenance)?)?;
+        Ok(())
+    };
     let enc = TextEncoder::load(&opts.cache, cfg.lang_len)?;
     let sep = strategy.sep();
     let mut policy = Policy::new(&cfg, sep, setting.seed)?;
@@ -505,7 +556,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
             evals = serde_json::from_value(get("evals")).unwrap_or_default();
             owners = serde_json::from_value(get("owners")).unwrap_or_default();
             eval_seconds = get("eval_seconds").as_f64().unwrap_or(0.0);
-            truncate_log(&log_path, state.stage, state.iteration)?;
+            pending_start = Some((state.stage, state.iteration));
             if state.stage_done {
                 state.stage += 1;
                 state.iteration = 0;
@@ -514,10 +565,14 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                 resumed_opt = Some(dir.clone());
             }
             eprintln!("resuming {} at stage {} iteration {}", root.display(), state.stage + 1, state.iteration);
+        } else {
+            // killed before its first checkpoint: it starts again from zero, and so does its log
+            pending_start = Some((0, 0));
         }
     } else {
-        truncate_log(&log_path, 0, 0)?;
+        pending_start = Some((0, 0));
     }
+    let mut started = false;
 
     let mut cache: BTreeMap<String, SkillData> = BTreeMap::new();
     let mut batcher = Batcher::new(cfg.grid, cfg.action_grid())?.with_crops(cfg.c2f_extent);
@@ -556,6 +611,10 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         if let Some(dir) = resumed_opt.take() {
             checkpoint::load_optimizer(&dir, &mut opt, &state)?;
         }
+        if !started {
+            start_run(pending_start.take())?;
+            started = true;
+        }
         let trainable_params = opt.trainable();
         let total_params = policy.total_params();
         eprintln!(
@@ -577,13 +636,17 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                     .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
                     .progress_chars("=> "),
             );
-            b.set_prefix(format!("stage {}", m + 1));
+            b.set_prefix(format!("{}stage {}/{}", opts.label, m + 1, setting.stages.len()));
             b.set_position(state.iteration);
             b
         } else {
             indicatif::ProgressBar::hidden()
         };
         let stage_start = Instant::now();
+        let stage_first = state.iteration;
+        // without a terminal (a log file, a cluster job) a plain line every tenth of the stage
+        let plain = opts.progress && !std::io::IsTerminal::is_terminal(&std::io::stderr());
+        let plain_every = (st.iterations / 10).max(1);
         let mut window = Instant::now();
         let mut window_iters = 0u64;
         let mut last_loss;
@@ -670,6 +733,20 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
                 window_iters = 0;
             }
             bar.set_position(state.iteration);
+            if plain && (state.iteration % plain_every == 0 || state.iteration == st.iterations) {
+                let done = state.iteration - stage_first;
+                let rate = done as f64 / stage_start.elapsed().as_secs_f64().max(1e-9);
+                let eta = (st.iterations - state.iteration) as f64 / rate.max(1e-9);
+                eprintln!(
+                    "{}stage {}/{}: {}/{} iterations, {rate:.2} it/s, eta {}, loss {loss_v:.3}",
+                    opts.label,
+                    m + 1,
+                    setting.stages.len(),
+                    state.iteration,
+                    st.iterations,
+                    crate::util::hms(eta)
+                );
+            }
             let at_end = state.iteration == st.iterations;
             if state.iteration % t.checkpoint_every == 0 || at_end {
                 if at_end {
@@ -703,7 +780,7 @@ pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
         state.extra = save_extra(&summaries, &evals, &owners, eval_seconds);
         let dir = stage_dir(root, m, st.iterations);
         checkpoint::update_state(&dir, &state)?;
-        write_results(setting, root, &evals, &summaries, &owners, sep, eval_seconds)?;
+        write_results(setting, root, &evals, &summaries, &owners, sep, eval_seconds, &provenance)?;
         if let Some(s) = summaries.last() {
             eprintln!(
                 "stage {} done: {:.1} s of training, loss {:.3}: {}",

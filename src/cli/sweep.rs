@@ -1,0 +1,314 @@
+//! `nbagent sweep`: settings x task orders x seeds x methods in one command. Each run is the
+//! ordinary run directory of `nbagent train` (`<runs>/<setting>-<method>-seed<seed>[-order<o>]`):
+//! a finished run is skipped, an unfinished one resumes from its last checkpoint, a failed run
+//! is reported and the others go on. `--shard I/N` takes every N-th run starting at I (0-based),
+//! so a cluster's job array splits one sweep over machines (docs/experiments.md has the Slurm
+//! lines); there is no scheduler here.
+
+use super::train::{build_setting, default_run_dir, record_missing};
+use crate::eval::report::Results;
+use crate::train::run::{train, RunOptions};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+#[derive(Args, Debug)]
+pub struct SweepArgs {
+    /// Settings (built-in names or TOML files), comma-separated.
+    #[arg(long, value_delimiter = ',', required = true)]
+    pub settings: Vec<String>,
+    /// Methods, comma-separated (joint, ft, er, lwf, nbagent); default each setting's own.
+    #[arg(long, value_delimiter = ',')]
+    pub methods: Vec<String>,
+    /// Seeds, comma-separated, or a range `0..3` (0, 1, 2).
+    #[arg(long, default_value = "0")]
+    pub seeds: String,
+    /// Task orders, comma-separated (1 = the paper's IDs).
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub orders: Vec<usize>,
+    /// This machine's share: `I/N` runs every N-th run starting at run I (0-based).
+    #[arg(long)]
+    pub shard: Option<String>,
+    /// Where the run directories go.
+    #[arg(long, default_value = "runs")]
+    pub runs: PathBuf,
+    #[arg(long, default_value = "data")]
+    pub data: PathBuf,
+    #[arg(long)]
+    pub cache_dir: Option<PathBuf>,
+    /// Compute threads of every run (same seed and threads, same bits).
+    #[arg(long, default_value_t = 2)]
+    pub threads: usize,
+    /// Override every stage's iterations (recorded in each run's setting.json).
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    /// Test episodes per skill after every stage (default: the setting's, the paper's 25).
+    #[arg(long)]
+    pub eval_episodes: Option<usize>,
+    /// Print the runs and their state (finished, resumable, new) and stop.
+    #[arg(long)]
+    pub dry_run: bool,
+    /// Stop each run after this many iterations in this process, as if killed (tests of resume).
+    #[arg(long, hide = true)]
+    pub stop_after: Option<u64>,
+}
+
+/// Seeds as a list `0,1,2` or a half-open range `0..3`.
+pub fn parse_seeds(s: &str) -> Result<Vec<u64>> {
+    let bad = || anyhow::anyhow!("--seeds {s:?}: give seeds as 0,1,2 or a range 0..3");
+    let seeds: Vec<u64> = if let Some((a, b)) = s.split_once("..") {
+        let (a, b): (u64, u64) = (a.trim().parse().map_err(|_| bad())?, b.trim().parse().map_err(|_| bad())?);
+        if b <= a {
+            bail!("--seeds {s:?}: the range is empty (the end is excluded)");
+        }
+        if b - a > MAX_RUNS as u64 {
+            bail!("--seeds {s:?}: at most {MAX_RUNS} seeds");
+        }
+        (a..b).collect()
+    } else {
+        s.split(',').map(|x| x.trim().parse::<u64>().map_err(|_| bad())).collect::<Result<_>>()?
+    };
+    let mut sorted = seeds.clone();
+    sorted.sort_unstable();
+    sorted.dedup();
+    if sorted.len() != seeds.len() {
+        bail!("--seeds {s:?}: a seed is listed twice");
+    }
+    Ok(seeds)
+}
+
+/// `I/N` with 0 <= I < N.
+pub fn parse_shard(s: &str) -> Result<(usize, usize)> {
+    let bad = || anyhow::anyhow!("--shard {s:?}: give I/N with 0 <= I < N, e.g. 0/4");
+    let (i, n) = s.split_once('/').ok_or_else(bad)?;
+    let (i, n): (usize, usize) = (i.trim().parse().map_err(|_| bad())?, n.trim().parse().map_err(|_| bad())?);
+    if n == 0 || i >= n {
+        return Err(bad());
+    }
+    Ok((i, n))
+}
+
+/// The most runs one sweep lists (a guard against a typo like `--seeds 0..1000000`).
+pub const MAX_RUNS: usize = 10_000;
+
+/// One run of the sweep, resolved: its setting and directory.
+pub struct Planned {
+    pub setting: crate::config::Setting,
+    pub dir: PathBuf,
+}
+
+/// What a run directory holds.
+#[derive(Debug, PartialEq, Eq)]
+pub enum State {
+    New,
+    /// Checkpoints or a setting, no finished results yet.
+    Resumable,
+    Finished,
+}
+
+pub fn state_of(dir: &Path) -> State {
+    if let Ok(r) = Results::read(&dir.join("results.json")) {
+        if r.finished() && r.stages_total > 0 {
+            return State::Finished;
+        }
+    }
+    if dir.join("setting.json").exists() {
+        State::Resumable
+    } else {
+        State::New
+    }
+}
+
+/// Every run of the sweep in its order (setting, order, seed, method), this shard's share only;
+/// every setting and flag is checked before any run starts.
+pub fn plan(a: &SweepArgs) -> Result<Vec<Planned>> {
+    if a.threads == 0 {
+        bail!("--threads 0: give at least 1");
+    }
+    let seeds = parse_seeds(&a.seeds)?;
+    let shard = a.shard.as_deref().map(parse_shard).transpose()?;
+    let methods: Vec<Option<&str>> =
+        if a.methods.is_empty() { vec![None] } else { a.methods.iter().map(|m| Some(m.as_str())).collect() };
+    let total = a.settings.len() * a.orders.len() * seeds.len() * methods.len();
+    if total > MAX_RUNS {
+        bail!("the sweep lists {total} runs: at most {MAX_RUNS}");
+    }
+    let mut all = Vec::new();
+    for name in &a.settings {
+        for &order in &a.orders {
+            for &seed in &seeds {
+                for m in &methods {
+                    let setting = build_setting(name, *m, Some(order), Some(seed), a.iterations, a.eval_episodes)
+                        .with_context(|| format!("sweep: setting {name:?}, order {order}, seed {seed}"))?;
+                    let dir = default_run_dir(&a.runs, &setting);
+                    all.push(Planned { setting, dir });
+                }
+            }
+        }
+    }
+    let mut dirs: Vec<&PathBuf> = all.iter().map(|p| &p.dir).collect();
+    dirs.sort();
+    if let Some(w) = dirs.windows(2).find(|w| w[0] == w[1]) {
+        bail!("the sweep names run {} twice (a setting or method listed twice?)", w[0].display());
+    }
+    Ok(match shard {
+        None => all,
+        Some((i, n)) => all.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, p)| p).collect(),
+    })
+}
+
+/// One line of a finished run: its metrics.
+fn summary_line(dir: &Path) -> String {
+    match Results::read(&dir.join("results.json")) {
+        Ok(r) => {
+            let x = &r.metrics;
+            let f = |v: Option<f64>| v.map(|v| format!("{v:.1}")).unwrap_or_else(|| "-".into());
+            format!(
+                "Base {:.1} / Novel {} / All {:.1} / Avg {} / For {}",
+                x.base,
+                f(x.novel),
+                x.all,
+                f(x.avg),
+                f(x.forgetting)
+            )
+        }
+        Err(e) => format!("no results ({e:#})"),
+    }
+}
+
+pub fn run(a: SweepArgs) -> Result<i32> {
+    let planned = plan(&a)?;
+    crate::util::set_compute_threads(a.threads);
+    let n = planned.len();
+    let states: Vec<State> = planned.iter().map(|p| state_of(&p.dir)).collect();
+    let count = |s: State| states.iter().filter(|x| **x == s).count();
+    println!(
+        "sweep: {n} run(s){}: {} finished, {} to resume, {} new",
+        a.shard.as_deref().map(|s| format!(" (shard {s})")).unwrap_or_default(),
+        count(State::Finished),
+        count(State::Resumable),
+        count(State::New)
+    );
+    if a.dry_run {
+        for (k, (p, s)) in planned.iter().zip(&states).enumerate() {
+            println!("run {}/{n}: {} ({s:?})", k + 1, p.dir.display());
+        }
+        return Ok(0);
+    }
+    let sim = crate::config::SimConfig::default_preset();
+    let cache = crate::lang::cache_dir(a.cache_dir.as_deref());
+    let mut failed: Vec<(PathBuf, String)> = Vec::new();
+    for (k, (p, s)) in planned.iter().zip(states).enumerate() {
+        let label = format!(
+            "run {}/{n} {} {} seed {}{}: ",
+            k + 1,
+            p.setting.name,
+            p.setting.method.name(),
+            p.setting.seed,
+            if p.setting.order == 1 { String::new() } else { format!(" order {}", p.setting.order) }
+        );
+        if s == State::Finished {
+            println!("{label}finished before, skipped: {}", summary_line(&p.dir));
+            continue;
+        }
+        let t0 = Instant::now();
+        let one = || -> Result<bool> {
+            record_missing(&p.setting, &a.data, a.threads)?;
+            let opts = RunOptions {
+                data: a.data.clone(),
+                run_dir: p.dir.clone(),
+                cache: cache.clone(),
+                threads: a.threads,
+                resume: s == State::Resumable,
+                stop_after: a.stop_after,
+                progress: true,
+                label: label.clone(),
+                sim: sim.clone(),
+                evaluate: true,
+            };
+            Ok(train(&p.setting, &opts)?.finished)
+        };
+        // a panic in one run is that run's failure, not the sweep's end
+        let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(one))
+            .unwrap_or_else(|_| Err(anyhow::anyhow!("the run panicked")));
+        let took = crate::util::hms(t0.elapsed().as_secs_f64());
+        match outcome {
+            Ok(true) => println!("{label}finished in {took}: {}", summary_line(&p.dir)),
+            Ok(false) => println!("{label}stopped after {took} (--stop-after): resume with the same command"),
+            Err(e) => {
+                println!("{label}FAILED after {took}: {e:#}");
+                failed.push((p.dir.clone(), format!("{e:#}")));
+            }
+        }
+    }
+    if failed.is_empty() {
+        println!("sweep: done");
+        Ok(0)
+    } else {
+        println!("sweep: {} of {n} run(s) failed:", failed.len());
+        for (d, e) in &failed {
+            println!("  {}: {e}", d.display());
+        }
+        Ok(1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_and_shards_parse_and_bad_ones_are_named() {
+        assert_eq!(parse_seeds("0,1,2").unwrap(), vec![0, 1, 2]);
+        assert_eq!(parse_seeds("3..6").unwrap(), vec![3, 4, 5]);
+        for bad in ["", "a", "1,1", "3..3", "0..99999999", "-1"] {
+            let e = parse_seeds(bad).unwrap_err().to_string();
+            assert!(e.contains("--seeds"), "{bad}: {e}");
+        }
+        assert_eq!(parse_shard("1/4").unwrap(), (1, 4));
+        for bad in ["4/4", "0/0", "1", "a/b", "-1/2"] {
+            assert!(parse_shard(bad).unwrap_err().to_string().contains("--shard"), "{bad}");
+        }
+    }
+
+    fn args(shard: Option<&str>) -> SweepArgs {
+        SweepArgs {
+            settings: vec!["kitchen-5-1".into()],
+            methods: vec!["er".into(), "nbagent".into()],
+            seeds: "0..3".into(),
+            orders: vec![1, 2],
+            shard: shard.map(String::from),
+            runs: "runs".into(),
+            data: "data".into(),
+            cache_dir: None,
+            threads: 2,
+            iterations: None,
+            eval_episodes: None,
+            dry_run: true,
+            stop_after: None,
+        }
+    }
+
+    /// The shards of a sweep are disjoint and together its whole plan.
+    #[test]
+    fn shards_split_the_plan() {
+        let all: Vec<PathBuf> = plan(&args(None)).unwrap().into_iter().map(|p| p.dir).collect();
+        assert_eq!(all.len(), 12);
+        assert_eq!(all[0], PathBuf::from("runs/kitchen-5-1-er-seed0"));
+        assert_eq!(all[1], PathBuf::from("runs/kitchen-5-1-nbagent-seed0"));
+        assert_eq!(all[6], PathBuf::from("runs/kitchen-5-1-er-seed0-order2"));
+        let mut joined: Vec<PathBuf> =
+            (0..5).flat_map(|i| plan(&args(Some(&format!("{i}/5")))).unwrap().into_iter().map(|p| p.dir)).collect();
+        joined.sort();
+        let mut want = all.clone();
+        want.sort();
+        assert_eq!(joined, want);
+        let mut dup = args(None);
+        dup.methods = vec!["er".into(), "er".into()];
+        assert!(plan(&dup).err().unwrap().to_string().contains("twice"));
+        let mut bad = args(None);
+        bad.methods = vec!["icarl-x".into()];
+        assert!(format!("{:#}", plan(&bad).err().unwrap()).contains("--method"));
+    }
+}

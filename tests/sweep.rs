@@ -1,0 +1,177 @@
+//! `nbagent sweep` on the tiny model, two seeds: stopped part way (twice, as if killed) and once
+//! killed for real with SIGKILL, then started again, it ends with the same files as a sweep that
+//! was never interrupted (timings aside), and with no temporary file left behind.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+fn nbagent(args: &[&str], cwd: &Path) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_nbagent")).args(args).current_dir(cwd).output().expect("binary runs")
+}
+
+fn text(o: &Output) -> String {
+    format!("{}{}", String::from_utf8_lossy(&o.stdout), String::from_utf8_lossy(&o.stderr))
+}
+
+const SETTING: &str = r#"
+name = "tiny-sweep"
+model = "tiny"
+method = "er"
+seed = 0
+episodes = 2
+memory = 1
+skills = ["pick_up_cup", "open_grill", "turn_tap", "close_microwave"]
+base = 2
+step = 2
+base_iterations = 6
+step_iterations = 5
+
+[train]
+batch = 2
+lr = 5e-4
+log_every = 1
+checkpoint_every = 2
+
+[eval]
+episodes = 2
+max_actions = 2
+"#;
+
+/// Every file under `dir` by relative path, with the parts that must not depend on the
+/// interruption: timings and the process's provenance are dropped.
+fn snapshot(dir: &Path) -> BTreeMap<PathBuf, String> {
+    fn walk(root: &Path, d: &Path, out: &mut BTreeMap<PathBuf, String>) {
+        for e in std::fs::read_dir(d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out);
+                continue;
+            }
+            let rel = p.strip_prefix(root).unwrap().to_path_buf();
+            let name = rel.file_name().unwrap().to_string_lossy().into_owned();
+            let bytes = std::fs::read(&p).unwrap();
+            let content = match name.as_str() {
+                "results.json" => {
+                    let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+                    v.as_object_mut().unwrap().remove("compute");
+                    v.as_object_mut().unwrap().remove("provenance");
+                    v.to_string()
+                }
+                "train_log.jsonl" => String::from_utf8(bytes)
+                    .unwrap()
+                    .lines()
+                    .map(|l| {
+                        let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                        v.as_object_mut().unwrap().remove("it_s");
+                        v.to_string()
+                    })
+                    .collect::<Vec<_>>()
+                    .join("\n"),
+                // stage seconds and eval seconds live in the state; the weights must be equal
+                "state.json" => {
+                    let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+                    let o = v.as_object_mut().unwrap();
+                    o.remove("train_seconds");
+                    o.remove("extra");
+                    v.to_string()
+                }
+                "metrics.md" => String::from_utf8(bytes)
+                    .unwrap()
+                    .lines()
+                    .filter(|l| !l.starts_with("Trainable parameters"))
+                    .collect::<Vec<_>>()
+                    .join("\n"),
+                "provenance.json" | "matrix.png" | "stages.png" => "(present)".into(),
+                _ => format!("{:x?}", sha(&bytes)),
+            };
+            out.insert(rel, content);
+        }
+    }
+    let mut out = BTreeMap::new();
+    walk(dir, dir, &mut out);
+    out
+}
+
+fn sha(b: &[u8]) -> u64 {
+    // FNV-1a: enough to tell two files apart in a test
+    b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3))
+}
+
+#[test]
+fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let o = nbagent(
+        &[
+            "demos",
+            "--suite",
+            "kitchen",
+            "--skills",
+            "pick_up_cup,open_grill,turn_tap,close_microwave",
+            "--episodes",
+            "2",
+            "--out",
+            "data",
+        ],
+        dir,
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
+    let sweep = |runs: &str, extra: &[&str]| {
+        let mut a = vec!["sweep", "--settings", "tiny.toml", "--methods", "er", "--seeds", "0,1", "--runs", runs];
+        a.extend_from_slice(extra);
+        nbagent(&a, dir)
+    };
+
+    let o = sweep("whole", &[]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("run 1/2") && t.contains("run 2/2") && t.contains("sweep: done"), "{t}");
+    let whole = dir.join("whole");
+    for seed in 0..2 {
+        assert!(whole.join(format!("tiny-sweep-er-seed{seed}/episodes.csv")).is_file());
+    }
+
+    // stopped twice part way (in the first stage of each run, then across the stage boundary)
+    for stop in ["3", "4"] {
+        let o = sweep("stopped", &["--stop-after", stop]);
+        assert!(o.status.success(), "{}", text(&o));
+        assert!(text(&o).contains("stopped after"), "{}", text(&o));
+    }
+    let o = sweep("stopped", &["--dry-run"]);
+    assert!(text(&o).contains("0 finished, 2 to resume, 0 new"), "{}", text(&o));
+    let o = sweep("stopped", &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    // a finished sweep started again skips both runs
+    let o = sweep("stopped", &[]);
+    assert!(text(&o).contains("finished before, skipped") && !text(&o).contains("stage 1/2"), "{}", text(&o));
+
+    // killed for real once the first checkpoint is on disk (mid-run, maybe mid-write)
+    let mut child = Command::new(env!("CARGO_BIN_EXE_nbagent"))
+        .args(["sweep", "--settings", "tiny.toml", "--methods", "er", "--seeds", "0,1", "--runs", "killed"])
+        .current_dir(dir)
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let latest = dir.join("killed/tiny-sweep-er-seed0/checkpoints/LATEST");
+    let t0 = std::time::Instant::now();
+    while !latest.exists() && t0.elapsed().as_secs() < 300 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let o = sweep("killed", &[]);
+    assert!(o.status.success(), "{}", text(&o));
+
+    let want = snapshot(&whole);
+    for other in ["stopped", "killed"] {
+        let got = snapshot(&dir.join(other));
+        let names = |m: &BTreeMap<PathBuf, String>| m.keys().cloned().collect::<Vec<_>>();
+        assert_eq!(names(&got), names(&want), "{other}: the same files, and no temporary one left");
+        for (k, v) in &want {
+            assert_eq!(&got[k], v, "{other}: {} differs", k.display());
+        }
+    }
+}
