@@ -5,7 +5,8 @@
 //!
 //!     cargo run --release --example perturbed_experts -- [grid] [episodes] [shift] [yaw] [skill,...]
 use nbagent::config::SimConfig;
-use nbagent::sim::tasks::{quantised, ALL};
+use nbagent::sim::tasks::ALL;
+use nbagent::voxel::action::quantised;
 use nbagent::voxel::action::{rotation_bins, rotation_of_bins};
 use rand::{Rng, SeedableRng};
 

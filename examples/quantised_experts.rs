@@ -24,7 +24,7 @@ fn main() {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(e as u64);
             let offset: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.0..voxel));
             let mut ep = spec.episode(&cfg, 1_000_000 + e as u64, e % spec.variations).expect("episode");
-            let r = ep.run_expert_quantised(voxel, offset);
+            let r = nbagent::voxel::action::quantised_expert(&mut ep, voxel, offset);
             ok += r.success as usize;
             if let Some(err) = r.error {
                 let s = err.to_string();

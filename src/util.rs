@@ -35,6 +35,17 @@ pub fn tune_allocator() {
     }
 }
 
+/// The most worker threads a command takes.
+pub const MAX_THREADS: usize = 256;
+
+/// `--threads N`: 1 to [`MAX_THREADS`].
+pub fn check_threads(n: usize) -> anyhow::Result<()> {
+    if !(1..=MAX_THREADS).contains(&n) {
+        anyhow::bail!("--threads {n}: give 1 to {MAX_THREADS}");
+    }
+    Ok(())
+}
+
 /// Seconds as `1h02m03s`, `2m03s` or `3s` (progress lines and summaries).
 pub fn hms(secs: f64) -> String {
     let t = if secs.is_finite() { secs.max(0.0).round() as u64 } else { 0 };

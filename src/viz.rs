@@ -31,12 +31,23 @@ pub fn write_png(path: &Path, width: usize, height: usize, rgb: &[u8]) -> Result
 
 /// Write RGB frames as an animated GIF (`delay_ms` per frame, looping), atomically.
 pub fn write_gif(path: &Path, width: usize, height: usize, frames: &[Vec<u8>], delay_ms: u32) -> Result<(), VizError> {
+    write_gif_delays(path, width, height, frames, &vec![delay_ms; frames.len()])
+}
+
+/// A looping GIF whose frame `i` shows for `delays_ms[i]`.
+pub fn write_gif_delays(
+    path: &Path,
+    width: usize,
+    height: usize,
+    frames: &[Vec<u8>],
+    delays_ms: &[u32],
+) -> Result<(), VizError> {
     let err = |source| VizError::Encode { path: path.display().to_string(), source };
     let mut bytes = Vec::new();
     {
         let mut enc = image::codecs::gif::GifEncoder::new_with_speed(&mut bytes, 10);
         enc.set_repeat(image::codecs::gif::Repeat::Infinite).map_err(err)?;
-        for f in frames {
+        for (f, &delay_ms) in frames.iter().zip(delays_ms) {
             let rgba: Vec<u8> = f.chunks_exact(3).flat_map(|p| [p[0], p[1], p[2], 255]).collect();
             let buf = image::RgbaImage::from_raw(width as u32, height as u32, rgba).ok_or_else(|| {
                 err(image::ImageError::Parameter(image::error::ParameterError::from_kind(

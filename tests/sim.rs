@@ -372,7 +372,7 @@ fn kitchen_experts_survive_32_cubed_quantisation() {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(e);
             let offset: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.0..voxel));
             let mut ep = spec.episode(&cfg, 1_000_000 + e, e as usize % spec.variations).unwrap();
-            ok += ep.run_expert_quantised(voxel, offset).success as usize;
+            ok += nbagent::voxel::action::quantised_expert(&mut ep, voxel, offset).success as usize;
         }
         report.push((spec.name, ok));
     }

@@ -119,19 +119,36 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
     assert!(o.status.success(), "{}", text(&o));
     std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
     let sweep = |runs: &str, extra: &[&str]| {
-        let mut a = vec!["sweep", "--settings", "tiny.toml", "--methods", "er", "--seeds", "0,1", "--runs", runs];
+        let mut a =
+            vec!["sweep", "--settings", "tiny.toml", "--methods", "er,nbagent", "--seeds", "0,1", "--runs", runs];
         a.extend_from_slice(extra);
         nbagent(&a, dir)
     };
 
-    let o = sweep("whole", &[]);
+    let o = sweep("whole", &["--results", "kept"]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
-    assert!(t.contains("run 1/2") && t.contains("run 2/2") && t.contains("sweep: done"), "{t}");
+    assert!(t.contains("run 1/4") && t.contains("run 4/4") && t.contains("sweep: done"), "{t}");
     let whole = dir.join("whole");
     for seed in 0..2 {
         assert!(whole.join(format!("tiny-sweep-er-seed{seed}/episodes.csv")).is_file());
+        let kept = dir.join(format!("kept/tiny-sweep-nbagent-seed{seed}"));
+        assert!(kept.join("results.json").is_file() && kept.join("episodes.csv").is_file());
+        assert!(!kept.join("checkpoints").exists(), "no weights in the kept files");
     }
+    // the kept files are enough for the report, with intervals over the two seeds
+    let kept: Vec<String> =
+        ["er", "nbagent"].iter().flat_map(|m| (0..2).map(move |s| format!("kept/tiny-sweep-{m}-seed{s}"))).collect();
+    let mut args = vec!["report", "--against", "er", "--out", "rep", "--runs"];
+    args.extend(kept.iter().map(|s| s.as_str()));
+    let o = nbagent(&args, dir);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(t.contains("Paired difference against er") && t.contains("| nbagent | tiny-sweep |"), "{t}");
+    assert!(t.contains("FWT") && t.contains("| 2 |"), "{t}");
+    let episodes = std::fs::read_to_string(dir.join("rep/episodes.csv")).unwrap();
+    // 4 runs x (2 stages x 4 skills x 2 episodes), plus the header
+    assert_eq!(episodes.lines().count(), 1 + 4 * 2 * 4 * 2, "{episodes}");
 
     // stopped twice part way (in the first stage of each run, then across the stage boundary)
     for stop in ["3", "4"] {
@@ -140,7 +157,7 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
         assert!(text(&o).contains("stopped after"), "{}", text(&o));
     }
     let o = sweep("stopped", &["--dry-run"]);
-    assert!(text(&o).contains("0 finished, 2 to resume, 0 new"), "{}", text(&o));
+    assert!(text(&o).contains("0 finished, 4 to resume, 0 new"), "{}", text(&o));
     let o = sweep("stopped", &[]);
     assert!(o.status.success(), "{}", text(&o));
     // a finished sweep started again skips both runs
@@ -149,7 +166,7 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
 
     // killed for real once the first checkpoint is on disk (mid-run, maybe mid-write)
     let mut child = Command::new(env!("CARGO_BIN_EXE_nbagent"))
-        .args(["sweep", "--settings", "tiny.toml", "--methods", "er", "--seeds", "0,1", "--runs", "killed"])
+        .args(["sweep", "--settings", "tiny.toml", "--methods", "er,nbagent", "--seeds", "0,1", "--runs", "killed"])
         .current_dir(dir)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())

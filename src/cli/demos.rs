@@ -135,10 +135,27 @@ fn policy_episode(
     }
 }
 
+/// The most episodes per skill `demos` records (train seeds stay far below the test range).
+pub const MAX_EPISODES: usize = 10_000;
+/// The most seeds per variation `demos --check` runs.
+pub const MAX_CHECK_SEEDS: u64 = 100_000;
+
 pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
     let cfg = SimConfig::load(a.sim_config.as_deref())?;
     let specs = select_skills(&a.suite, a.skills.as_deref())?;
     let base = split_seed_base(&a.split)?;
+    Policy::parse(&a.policy)?;
+    if let Some(n) = a.episodes {
+        if !(1..=MAX_EPISODES).contains(&n) {
+            bail!("--episodes {n}: give 1 to {MAX_EPISODES}");
+        }
+    }
+    if !(1..=MAX_CHECK_SEEDS).contains(&a.seeds) {
+        bail!("--seeds {}: give 1 to {MAX_CHECK_SEEDS}", a.seeds);
+    }
+    if let Some(t) = a.threads {
+        crate::util::check_threads(t)?;
+    }
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1));
     if a.check {
         let mut jobs = Vec::new();
@@ -199,6 +216,18 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
     record(&a, &cfg, &specs, base, threads)
 }
 
+/// Remove `.<name>.<pid>.tmp` files (unfinished atomic writes of a killed process) in `dir`.
+fn remove_stale_tmp(dir: &std::path::Path) -> anyhow::Result<()> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Ok(()) };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with('.') && name.ends_with(".tmp") && e.path().is_file() {
+            std::fs::remove_file(e.path()).with_context(|| format!("cannot remove {}", e.path().display()))?;
+        }
+    }
+    Ok(())
+}
+
 /// One recorded (or found) episode file.
 #[derive(serde::Serialize)]
 struct IndexEntry {
@@ -230,6 +259,10 @@ fn record(
             let path = a.out.join(suite).join(s.name).join(&a.split).join(format!("ep_{e:04}.safetensors"));
             jobs.push((*s, e % s.variations, base + e as u64, path));
         }
+    }
+    // what a killed `demos` left: temporary files of episode writes that never finished
+    for s in specs {
+        remove_stale_tmp(&a.out.join(suite).join(s.name).join(&a.split))?;
     }
     let t0 = std::time::Instant::now();
     let results = crate::util::parallel_map(jobs.len(), threads, &|i| -> anyhow::Result<(IndexEntry, bool)> {
@@ -288,7 +321,18 @@ fn record(
     }
     let total: u64 = entries.iter().map(|e| e.bytes).sum();
     let index = a.out.join(suite).join(format!("index_{}.json", a.split));
-    crate::util::write_atomic(&index, serde_json::to_string_pretty(&entries)?.as_bytes())
+    // the index keeps the entries of the skills this call did not record
+    let mut all: Vec<serde_json::Value> = std::fs::read(&index)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Vec<serde_json::Value>>(&b).ok())
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|e| !specs.iter().any(|s| e.get("skill").and_then(|v| v.as_str()) == Some(s.name)))
+        .collect();
+    for e in &entries {
+        all.push(serde_json::to_value(e)?);
+    }
+    crate::util::write_atomic(&index, serde_json::to_string_pretty(&all)?.as_bytes())
         .with_context(|| format!("cannot write {}", index.display()))?;
     println!(
         "{suite} {}: {} episodes, {} bytes ({:.1} MB), {} kept from an earlier run; index {}",

@@ -26,7 +26,8 @@ pub struct EvalArgs {
     /// Test episodes per skill (default: the setting's).
     #[arg(long)]
     pub episodes: Option<usize>,
-    /// Write a GIF of each skill's first episode into this directory.
+    /// Write a GIF of each skill's test episode 0 into this directory, for a person: a 320-pixel
+    /// view, the motion between keyframes, the instruction and the outcome written on.
     #[arg(long)]
     pub gif: Option<PathBuf>,
     #[arg(long)]
@@ -51,6 +52,15 @@ fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>)> {
 }
 
 pub fn run(a: EvalArgs) -> Result<i32> {
+    crate::util::check_threads(a.threads)?;
+    if let Some(n) = a.episodes {
+        if !(1..=10_000).contains(&n) {
+            bail!("--episodes {n}: give 1 to 10000");
+        }
+    }
+    for sk in &a.skills {
+        crate::sim::tasks::lookup(sk)?;
+    }
     crate::util::set_compute_threads(a.threads);
     let sim = crate::config::SimConfig::default_preset();
     let cache = crate::lang::cache_dir(a.cache_dir.as_deref());
@@ -105,11 +115,22 @@ pub fn run(a: EvalArgs) -> Result<i32> {
         (None, Some(dir)) => {
             let (policy, owners) = load_checkpoint(dir)?;
             let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
-            let skills = if a.skills.is_empty() {
-                let run = dir.parent().and_then(|p| p.parent()).context("checkpoint outside a run: give --skills")?;
-                run_setting(run)?.skills_in_order()
-            } else {
-                a.skills.clone()
+            // inside a run directory, the run's setting gives the skills, the episode count, the
+            // action limit and the routing; a checkpoint on its own takes the paper's 25 and 25
+            let setting = match dir.parent().and_then(|p| p.parent()) {
+                Some(run) if run.join("setting.json").is_file() => Some(run_setting(run)?),
+                _ => None,
+            };
+            let skills = match (&setting, a.skills.is_empty()) {
+                (_, false) => a.skills.clone(),
+                (Some(s), true) => s.skills_in_order(),
+                (None, true) => {
+                    bail!("{}: not inside a run directory (no ../../setting.json): give --skills", dir.display())
+                }
+            };
+            let (episodes, max_actions, routing) = match &setting {
+                Some(s) => (a.episodes.unwrap_or(s.eval.episodes), s.eval.max_actions, s.routing),
+                None => (a.episodes.unwrap_or(25), 25, crate::config::setting::Routing::Bank),
             };
             let mut rows = Vec::new();
             for sk in &skills {
@@ -120,30 +141,31 @@ pub fn run(a: EvalArgs) -> Result<i32> {
                     &enc,
                     &sim,
                     sk,
-                    a.episodes.unwrap_or(25),
-                    25,
+                    episodes,
+                    max_actions,
                     a.threads,
-                    crate::config::setting::Routing::Bank,
+                    routing,
                     oracle,
                 )?;
                 println!("{sk}: {:.1}% of {} episodes", r.success, r.episodes.len());
                 if let Some(gdir) = &a.gif {
-                    std::fs::create_dir_all(gdir)?;
-                    let mut frames = Vec::new();
-                    crate::eval::rollout(
+                    std::fs::create_dir_all(gdir).with_context(|| format!("cannot create {}", gdir.display()))?;
+                    let mut film = crate::eval::film::Film::new(&sim);
+                    let o = crate::eval::rollout(
                         &policy,
                         &enc,
                         &sim,
                         spec,
                         0,
-                        25,
-                        crate::config::setting::Routing::Bank,
+                        max_actions,
+                        routing,
                         oracle,
-                        Some(&mut frames),
+                        Some(&mut film),
                     )?;
+                    debug_assert_eq!(Some(&o), r.episodes.first(), "filming changes nothing");
                     let path = gdir.join(format!("{sk}.gif"));
-                    crate::viz::write_gif(&path, sim.cameras.width, sim.cameras.height, &frames, 400)?;
-                    println!("  gif: {}", path.display());
+                    film.write_gif(&path)?;
+                    println!("  gif: {} ({} frames, test episode 0)", path.display(), film.frames.len());
                 }
                 rows.push(r);
             }
@@ -182,7 +204,8 @@ pub struct ReportArgs {
     /// Run directories (each with results.json).
     #[arg(long, num_args = 1.., required = true)]
     pub runs: Vec<PathBuf>,
-    /// Where to write report.md, report.csv (a row per run) and episodes.csv (every episode).
+    /// Where to write report.md, report.csv (a row per run), episodes.csv (every episode) and, per
+    /// setting, the figures <setting>-stages.png/.svg and <setting>-methods.png/.svg.
     #[arg(long, default_value = "runs/report")]
     pub out: PathBuf,
     /// Print each method's paired difference against this one (e.g. er), per seed.
@@ -207,7 +230,11 @@ pub fn report(a: ReportArgs) -> Result<i32> {
     crate::util::write_atomic(&a.out.join("report.md"), md.as_bytes())?;
     crate::util::write_atomic(&a.out.join("report.csv"), csv.as_bytes())?;
     crate::util::write_atomic(&a.out.join("episodes.csv"), episodes.as_bytes())?;
+    let figures = crate::eval::report::report_figures(&runs, &a.out)?;
     print!("{md}");
+    for f in &figures {
+        println!("figure: {}.png (and .svg)", f.display());
+    }
     println!("written: {}", a.out.display());
     Ok(0)
 }

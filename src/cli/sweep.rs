@@ -46,6 +46,10 @@ pub struct SweepArgs {
     /// Test episodes per skill after every stage (default: the setting's, the paper's 25).
     #[arg(long)]
     pub eval_episodes: Option<usize>,
+    /// Copy each finished run's small files (results, matrices, per-episode CSV, setting, log,
+    /// provenance; no checkpoints) to `<DIR>/<run name>/`, e.g. the repository's `results/`.
+    #[arg(long)]
+    pub results: Option<PathBuf>,
     /// Print the runs and their state (finished, resumable, new) and stop.
     #[arg(long)]
     pub dry_run: bool,
@@ -123,9 +127,7 @@ pub fn state_of(dir: &Path) -> State {
 /// Every run of the sweep in its order (setting, order, seed, method), this shard's share only;
 /// every setting and flag is checked before any run starts.
 pub fn plan(a: &SweepArgs) -> Result<Vec<Planned>> {
-    if a.threads == 0 {
-        bail!("--threads 0: give at least 1");
-    }
+    crate::util::check_threads(a.threads)?;
     let seeds = parse_seeds(&a.seeds)?;
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
     let methods: Vec<Option<&str>> =
@@ -156,6 +158,37 @@ pub fn plan(a: &SweepArgs) -> Result<Vec<Planned>> {
         None => all,
         Some((i, n)) => all.into_iter().enumerate().filter(|(k, _)| k % n == i).map(|(_, p)| p).collect(),
     })
+}
+
+/// The files of a run that `--results` keeps: everything a report or a reader needs, no weights.
+pub const SMALL_FILES: &[&str] = &[
+    "results.json",
+    "matrix.csv",
+    "metrics.md",
+    "episodes.csv",
+    "matrix.png",
+    "matrix.svg",
+    "stages.png",
+    "stages.svg",
+    "setting.json",
+    "provenance.json",
+    "memory.json",
+    "train_log.jsonl",
+];
+
+/// Copy a finished run's small files to `<to>/<run name>/` (each file written atomically).
+pub fn keep_small_files(run: &Path, to: &Path) -> Result<PathBuf> {
+    let name = run.file_name().with_context(|| format!("{}: a run directory has a name", run.display()))?;
+    let dest = to.join(name);
+    for f in SMALL_FILES {
+        let src = run.join(f);
+        if src.is_file() {
+            let bytes = std::fs::read(&src).with_context(|| format!("cannot read {}", src.display()))?;
+            crate::util::write_atomic(&dest.join(f), &bytes)
+                .with_context(|| format!("cannot write {}", dest.join(f).display()))?;
+        }
+    }
+    Ok(dest)
 }
 
 /// One line of a finished run: its metrics.
@@ -210,6 +243,9 @@ pub fn run(a: SweepArgs) -> Result<i32> {
         );
         if s == State::Finished {
             println!("{label}finished before, skipped: {}", summary_line(&p.dir));
+            if let Some(to) = &a.results {
+                keep_small_files(&p.dir, to)?;
+            }
             continue;
         }
         let t0 = Instant::now();
@@ -234,7 +270,12 @@ pub fn run(a: SweepArgs) -> Result<i32> {
             .unwrap_or_else(|_| Err(anyhow::anyhow!("the run panicked")));
         let took = crate::util::hms(t0.elapsed().as_secs_f64());
         match outcome {
-            Ok(true) => println!("{label}finished in {took}: {}", summary_line(&p.dir)),
+            Ok(true) => {
+                println!("{label}finished in {took}: {}", summary_line(&p.dir));
+                if let Some(to) = &a.results {
+                    println!("{label}small files kept in {}", keep_small_files(&p.dir, to)?.display());
+                }
+            }
             Ok(false) => println!("{label}stopped after {took} (--stop-after): resume with the same command"),
             Err(e) => {
                 println!("{label}FAILED after {took}: {e:#}");
@@ -285,6 +326,7 @@ mod tests {
             threads: 2,
             iterations: None,
             eval_episodes: None,
+            results: None,
             dry_run: true,
             stop_after: None,
         }

@@ -67,6 +67,7 @@ pub fn build_setting(
     eval_episodes: Option<usize>,
 ) -> Result<Setting> {
     let mut setting = Setting::load(name)?;
+    crate::sim::tasks::check_setting(&setting)?;
     if let Some(o) = order {
         setting = setting.with_order(o, std::path::Path::new(name))?;
     }
@@ -80,16 +81,24 @@ pub fn build_setting(
         }
     }
     if let Some(n) = eval_episodes {
-        if n == 0 {
-            anyhow::bail!("--eval-episodes 0: give at least 1");
+        if !(1..=10_000).contains(&n) {
+            anyhow::bail!("--eval-episodes {n}: give 1 to 10000");
         }
         setting.eval.episodes = n;
     }
     if let Some(n) = iterations {
-        if n == 0 {
-            anyhow::bail!("--iterations 0: give at least 1");
+        if !(1..=10_000_000).contains(&n) {
+            anyhow::bail!("--iterations {n}: give 1 to 10000000");
         }
         setting.stages.iter_mut().for_each(|s| s.iterations = n);
+        if setting.train.warmup > n {
+            // a quick run (e.g. the bit checks at --iterations 30): allowed, but said
+            eprintln!(
+                "note: --iterations {n} is below the setting's warm-up of {} iterations: the learning rate never \
+                 reaches its peak",
+                setting.train.warmup
+            );
+        }
     }
     if let Some(s) = seed {
         setting.seed = s;
@@ -104,9 +113,7 @@ pub fn default_run_dir(root: &std::path::Path, setting: &Setting) -> PathBuf {
 }
 
 pub fn run(a: TrainArgs) -> Result<i32> {
-    if a.threads == 0 {
-        anyhow::bail!("--threads 0: give at least 1");
-    }
+    crate::util::check_threads(a.threads)?;
     crate::util::set_compute_threads(a.threads);
     let setting = build_setting(&a.setting, a.method.as_deref(), a.order, a.seed, a.iterations, a.eval_episodes)?;
     let sim = crate::config::SimConfig::load(a.sim_config.as_deref())?;
@@ -151,10 +158,10 @@ pub fn run(a: TrainArgs) -> Result<i32> {
 pub fn record_missing(setting: &Setting, data: &std::path::Path, threads: usize) -> Result<()> {
     let mut by_suite: std::collections::BTreeMap<&'static str, Vec<String>> = Default::default();
     for sk in setting.skills_in_order() {
-        // too few files, or a first file this build does not read (another format version:
-        // `demos` records over every file that does not read back)
+        // too few files, or a file this build does not read (damaged, or another format
+        // version): `demos` records over every file that does not read back, whichever it is
         let ok = crate::train::data::episode_files(data, &sk, setting.episodes)
-            .is_ok_and(|files| files.first().is_some_and(|f| crate::data::Episode::read(f).is_ok()));
+            .is_ok_and(|files| files.iter().all(|f| crate::data::Episode::read(f).is_ok()));
         if !ok {
             by_suite.entry(crate::sim::tasks::lookup(&sk)?.suite.name()).or_default().push(sk);
         }

@@ -6,6 +6,9 @@ use std::path::Path;
 
 pub const TINY_TOML: &str = include_str!("../../configs/model/tiny.toml");
 
+/// Widths of the voxel skip the fused kernel is compiled for (`voxel_skip` takes one of them).
+pub const SKIP_WIDTHS: [usize; 5] = [4, 8, 16, 32, 64];
+
 #[derive(Debug, Clone, Deserialize, PartialEq, serde::Serialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelConfig {
@@ -195,7 +198,7 @@ impl ModelConfig {
         if self.c2f_extent != 0.0 && !(0.05..=1.0).contains(&self.c2f_extent) {
             return Err(src.invalid("c2f_extent", self.c2f_extent, "0 (one pass) or a crop side of 0.05 to 1.0 m"));
         }
-        let widths = crate::model::fused::SKIP_WIDTHS;
+        let widths = SKIP_WIDTHS;
         if self.voxel_skip != 0 && !widths.contains(&self.voxel_skip) {
             return Err(src.invalid("voxel_skip", self.voxel_skip, &format!("0 (none) or one of {widths:?}")));
         }

@@ -182,17 +182,32 @@ fn default_true() -> bool {
     true
 }
 fn default_shift() -> f64 {
-    crate::data::augment::MAX_SHIFT as f64
+    MAX_SHIFT as f64
 }
 fn default_yaw() -> i32 {
-    crate::data::augment::MAX_YAW_DEG
+    MAX_YAW_DEG
+}
+
+/// PerAct's augmentation: translation up to 12.5 cm per axis, yaw up to 45 degrees.
+pub const MAX_SHIFT: f32 = 0.125;
+pub const MAX_YAW_DEG: i32 = 45;
+
+/// How far augmentation moves a sample: shifts up to `shift` m per axis, yaw up to `yaw_deg`
+/// degrees in 5-degree steps. PerAct's is [`AugmentRange::PERACT`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AugmentRange {
+    pub shift: f32,
+    pub yaw_deg: i32,
+}
+
+impl AugmentRange {
+    pub const PERACT: AugmentRange = AugmentRange { shift: MAX_SHIFT, yaw_deg: MAX_YAW_DEG };
 }
 
 impl TrainConfig {
     /// The augmentation range, or `None` when off.
-    pub fn augmentation(&self) -> Option<crate::data::augment::Range> {
-        self.augment
-            .then_some(crate::data::augment::Range { shift: self.augment_shift as f32, yaw_deg: self.augment_yaw })
+    pub fn augmentation(&self) -> Option<AugmentRange> {
+        self.augment.then_some(AugmentRange { shift: self.augment_shift as f32, yaw_deg: self.augment_yaw })
     }
 }
 fn default_log_every() -> u64 {
@@ -260,8 +275,11 @@ pub struct Setting {
     pub order: usize,
 }
 
+/// The paper's memory: 4 episodes of every old skill.
+pub const DEFAULT_MEMORY_PER_SKILL: usize = 4;
+
 fn default_memory() -> usize {
-    crate::data::memory::DEFAULT_PER_SKILL
+    DEFAULT_MEMORY_PER_SKILL
 }
 fn default_order() -> usize {
     1
@@ -382,15 +400,9 @@ impl Setting {
             if st.skills.is_empty() {
                 return Err(src.invalid(&format!("stages[{i}].skills"), "[]", "at least one skill"));
             }
+            // that each name is a skill is checked where skills are known
+            // (`sim::tasks::check_setting`): config is the bottom layer
             for sk in &st.skills {
-                if crate::sim::tasks::lookup(sk).is_err() {
-                    let names: Vec<&str> = crate::sim::tasks::ALL.iter().map(|s| s.name).collect();
-                    return Err(src.invalid(
-                        &format!("stages[{i}].skills"),
-                        format!("{sk:?}"),
-                        &format!("a skill name: {}", names.join(", ")),
-                    ));
-                }
                 if !seen.insert(sk.clone()) {
                     return Err(src.invalid(&format!("stages[{i}].skills"), format!("{sk:?}"), "each skill once"));
                 }
@@ -400,14 +412,27 @@ impl Setting {
         check_range(src, "memory", self.memory, 0, 64)?;
         check_range(src, "eval.episodes", self.eval.episodes, 1, 10_000)?;
         check_range(src, "eval.max_actions", self.eval.max_actions, 1, 1000)?;
-        if !(self.srd.tau > 0.0 && self.srd.tau.is_finite()) {
-            return Err(src.invalid("srd.tau", self.srd.tau, "a positive number"));
+        // loss weights and temperatures: finite, in a range a run can use
+        for (key, v, lo_open, lo, hi) in [
+            ("srd.lambda", self.srd.lambda, false, 0.0, 100.0),
+            ("srd.tau", self.srd.tau, true, 0.0, 100.0),
+            ("lwf.lambda", self.lwf.lambda, false, 0.0, 100.0),
+            ("lwf.tau", self.lwf.tau, true, 0.0, 100.0),
+        ] {
+            let ok = v.is_finite() && (if lo_open { v > lo } else { v >= lo }) && v <= hi;
+            if !ok {
+                let range =
+                    if lo_open { format!("a number in ({lo}, {hi}]") } else { format!("a number in [{lo}, {hi}]") };
+                return Err(src.invalid(key, v, &range));
+            }
         }
-        if !(self.lwf.tau > 0.0 && self.lwf.tau.is_finite()) {
-            return Err(src.invalid("lwf.tau", self.lwf.tau, "a positive number"));
-        }
-        if !(self.lwf.lambda >= 0.0 && self.lwf.lambda.is_finite()) {
-            return Err(src.invalid("lwf.lambda", self.lwf.lambda, "a number >= 0"));
+        let shortest = self.stages.iter().map(|s| s.iterations).min().unwrap_or(0);
+        if self.train.warmup > shortest {
+            return Err(src.invalid(
+                "train.warmup",
+                self.train.warmup,
+                &format!("0 to the shortest stage's {shortest} iterations"),
+            ));
         }
         if self.method == Method::Joint && self.stages.len() != 1 {
             return Err(src.invalid("method", "\"joint\"", "a single [[stages]] table (joint training is one stage)"));
@@ -498,8 +523,10 @@ mod tests {
         let o = Path::new("x.toml");
         let err = Setting::from_toml(&base.replace("seed = 0", "seed = 0\nsede = 1"), o).unwrap_err().to_string();
         assert!(err.contains("sede"), "{err}");
-        let err =
-            Setting::from_toml(&base.replace("\"close_microwave\"", "\"close_microwav\""), o).unwrap_err().to_string();
+        // skill names are checked where skills are known (`sim::tasks::check_setting`): a
+        // setting with a misspelt one parses, and is refused there
+        let misspelt = Setting::from_toml(&base.replace("\"close_microwave\"", "\"close_microwav\""), o).unwrap();
+        let err = crate::sim::tasks::check_setting(&misspelt).unwrap_err().to_string();
         assert!(err.contains("close_microwav") && err.contains("stages[0].skills"), "{err}");
         let err = Setting::from_toml(&base.replace("model = \"cpu\"", "model = \"huge\""), o).unwrap_err().to_string();
         assert!(err.contains("huge") && err.contains("tiny, cpu, paper"), "{err}");

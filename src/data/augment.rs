@@ -8,22 +8,9 @@ use crate::voxel::{ActionBins, GridSpec};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-pub const MAX_SHIFT: f32 = 0.125;
-pub const MAX_YAW_DEG: i32 = 45;
+pub use crate::config::setting::{AugmentRange as Range, MAX_SHIFT, MAX_YAW_DEG};
 pub const YAW_STEP_DEG: i32 = 5;
 const TRIES: usize = 100;
-
-/// How far augmentation moves a sample: shifts up to `shift` m per axis, yaw up to `yaw_deg`
-/// degrees in 5-degree steps. PerAct's is [`Range::PERACT`].
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Range {
-    pub shift: f32,
-    pub yaw_deg: i32,
-}
-
-impl Range {
-    pub const PERACT: Range = Range { shift: MAX_SHIFT, yaw_deg: MAX_YAW_DEG };
-}
 
 /// Draw a transform, apply it to `points` (in place, NaN stay NaN) and return the moved action
 /// with the transform used (identity when no draw kept the action in the grid). PerAct's range.

@@ -35,8 +35,7 @@ pub trait SelectionRule {
     fn name(&self) -> &'static str;
 }
 
-/// The paper's memory: 4 episodes of every old skill.
-pub const DEFAULT_PER_SKILL: usize = 4;
+pub use crate::config::setting::DEFAULT_MEMORY_PER_SKILL as DEFAULT_PER_SKILL;
 
 /// Uniformly at random, from a seed (the same seed keeps the same episodes).
 #[derive(Debug, Clone, Copy)]

@@ -191,6 +191,14 @@ impl Matrix {
             cols.remove(0);
         }
         let skills: Vec<String> = cols.iter().map(|c| c.to_string()).collect();
+        for (i, sk) in skills.iter().enumerate() {
+            if sk.is_empty() {
+                bail!("{}: header column {} has no skill name", origin.display(), i + 1 + usize::from(has_stage));
+            }
+            if skills[..i].contains(sk) {
+                bail!("{}: skill {sk:?} is named twice in the header (each skill once)", origin.display());
+            }
+        }
         let mut rows = Vec::new();
         for (ln, l) in lines.enumerate() {
             let mut cells: Vec<&str> = l.split(',').map(|c| c.trim()).collect();
@@ -206,8 +214,17 @@ impl Matrix {
                     if c.is_empty() {
                         Ok(f64::NAN)
                     } else {
-                        c.parse::<f64>()
-                            .with_context(|| format!("{}: line {}: {c:?} is not a number", origin.display(), ln + 2))
+                        let v = c
+                            .parse::<f64>()
+                            .with_context(|| format!("{}: line {}: {c:?} is not a number", origin.display(), ln + 2))?;
+                        if !(0.0..=100.0).contains(&v) {
+                            bail!(
+                                "{}: line {}: {c:?} is not a success rate (a percentage in [0, 100])",
+                                origin.display(),
+                                ln + 2
+                            );
+                        }
+                        Ok(v)
                     }
                 })
                 .collect::<Result<Vec<f64>>>()?;
@@ -324,5 +341,16 @@ mod tests {
         assert!(err.contains("--base 3"), "{err}");
         let err = Matrix::from_csv("a,b,c\n1,2,3\n1,2\n", 1, Path::new("t.csv")).unwrap_err().to_string();
         assert!(err.contains("line 3"), "{err}");
+        for (csv, want) in [
+            ("a,b\n150,2\n", "\"150\""),
+            ("a,b\n-50,2\n", "\"-50\""),
+            ("a,b\ninf,2\n", "\"inf\""),
+            ("a,b\nNaN,2\n", "\"NaN\""),
+            ("a,a\n1,2\n", "named twice"),
+            ("a,\n1,2\n", "no skill name"),
+        ] {
+            let err = Matrix::from_csv(csv, 1, Path::new("t.csv")).unwrap_err().to_string();
+            assert!(err.contains(want) && err.contains("t.csv"), "{csv:?}: {err}");
+        }
     }
 }

@@ -6,7 +6,9 @@
 //! at a refused action. After the last action the scene settles as in the demos. Episodes run
 //! side by side on `threads` workers.
 
+pub mod film;
 pub mod metrics;
+pub mod plots;
 pub mod report;
 pub mod stats;
 
@@ -168,7 +170,7 @@ pub fn rollout(
     max_actions: usize,
     routing: Routing,
     oracle: Option<usize>,
-    frames: Option<&mut Vec<Vec<u8>>>,
+    film: Option<&mut film::Film>,
 ) -> Result<EpisodeOutcome> {
     let seed = TEST_SEED_BASE + e as u64;
     let variation = e % spec.variations;
@@ -179,7 +181,7 @@ pub fn rollout(
     let mut renderer = Renderer::new();
     let mut frame = Frame::new(sim.cameras.width, sim.cameras.height);
     let mut vox = Voxelisers::for_policy(&policy.cfg)?;
-    let mut frames = frames;
+    let mut film = film;
     let mut outcome = EpisodeOutcome {
         seed,
         variation,
@@ -189,15 +191,29 @@ pub fn rollout(
         error: None,
         slot,
     };
+    let top = ep.instruction.clone();
+    let white = [255, 255, 255];
     for t in 0..max_actions {
         renderer.render(&ep.world, &rig.front, &mut frame);
-        if let Some(f) = frames.as_deref_mut() {
-            f.push(frame.rgb.clone());
-        }
         let points = rig.front.world_points(&frame);
         let action = act_points(policy, &mut vox, &points, &frame.rgb, proprio_of(&ep.world, t), &lang, slot)?.action;
         outcome.actions = t + 1;
-        match ep.step_action(&action) {
+        let stepped = match film.as_deref_mut() {
+            Some(f) => {
+                let bottom = format!("action {} of at most {max_actions}", t + 1);
+                f.shoot(&ep.world, &top, &bottom, white)?;
+                let mut filmed = Ok(());
+                let r = ep.step_action_watched(&action, &mut |w| {
+                    if filmed.is_ok() {
+                        filmed = f.watch(w, &top, &bottom);
+                    }
+                });
+                filmed?;
+                r
+            }
+            None => ep.step_action(&action),
+        };
+        match stepped {
             Ok(true) => {
                 outcome.success = true;
                 break;
@@ -210,11 +226,28 @@ pub fn rollout(
         }
     }
     if !outcome.success && outcome.error.is_none() {
-        outcome.success = ep.settle();
+        outcome.success = match film.as_deref_mut() {
+            Some(f) => {
+                let bottom = format!("settling after {} actions", outcome.actions);
+                let mut filmed = Ok(());
+                let ok = ep.settle_watched(&mut |w| {
+                    if filmed.is_ok() {
+                        filmed = f.watch(w, &top, &bottom);
+                    }
+                });
+                filmed?;
+                ok
+            }
+            None => ep.settle(),
+        };
     }
-    if let Some(f) = frames {
-        renderer.render(&ep.world, &rig.front, &mut frame);
-        f.push(frame.rgb.clone());
+    if let Some(f) = film {
+        let (text, ink) = match (&outcome.error, outcome.success) {
+            (_, true) => (format!("success after {} actions", outcome.actions), [90, 230, 90]),
+            (Some(e), false) => (format!("failed at action {}: {e}", outcome.actions), [255, 110, 90]),
+            (None, false) => (format!("failed: not done after {} actions", outcome.actions), [255, 110, 90]),
+        };
+        f.shoot(&ep.world, &top, &text, ink)?;
     }
     Ok(outcome)
 }

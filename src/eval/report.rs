@@ -1,4 +1,5 @@
-//! Per-run results (`results.json`, `matrix.csv`, `metrics.md`, `matrix.png`, `stages.png`) and
+//! Per-run results (`results.json`, `matrix.csv`, `metrics.md`, `episodes.csv`, `matrix.png/.svg`,
+//! `stages.png/.svg`) and
 //! the cross-run comparison table of `nbagent report`.
 
 use super::metrics::{round1, Matrix, Metrics};
@@ -164,89 +165,34 @@ impl Results {
         s
     }
 
-    /// Write results.json, matrix.csv, metrics.md, episodes.csv and the two plots into `dir`.
+    /// Write results.json, matrix.csv, metrics.md, episodes.csv and the two figures (PNG and SVG) into `dir`.
     pub fn write(&self, dir: &Path) -> Result<()> {
         crate::util::write_atomic(&dir.join("results.json"), &serde_json::to_vec_pretty(self)?)?;
         crate::util::write_atomic(&dir.join("matrix.csv"), self.matrix.to_csv().as_bytes())?;
         crate::util::write_atomic(&dir.join("metrics.md"), self.metrics_markdown().as_bytes())?;
         let episodes = format!("{}{}", Self::EPISODES_HEADER, self.episodes_csv());
         crate::util::write_atomic(&dir.join("episodes.csv"), episodes.as_bytes())?;
-        heat_map(&self.matrix, &dir.join("matrix.png"))?;
-        stage_plot(&self.metrics, &dir.join("stages.png"))?;
-        Ok(())
+        self.write_figures(dir)
     }
-}
 
-/// The success matrix as a heat map: one cell per (stage, skill), black where not evaluated,
-/// a white frame on the diagonal cells (the stage that learned the skill).
-pub fn heat_map(m: &Matrix, path: &Path) -> Result<()> {
-    let (cw, ch) = (24usize, 24usize);
-    let (w, h) = (m.skills.len() * cw, m.stages() * ch);
-    let mut img = vec![0u8; w * h * 3];
-    for (r, row) in m.rows.iter().enumerate() {
-        for (c, v) in row.iter().enumerate() {
-            let col = if v.is_finite() { crate::viz::colormap((*v / 100.0) as f32) } else { [0, 0, 0] };
-            for y in 0..ch {
-                for x in 0..cw {
-                    let edge = x == 0 || y == 0 || x == cw - 1 || y == ch - 1;
-                    let px = if edge && m.stage_of[c] == r { [255, 255, 255] } else { col };
-                    let i = ((r * ch + y) * w + c * cw + x) * 3;
-                    img[i..i + 3].copy_from_slice(&px);
-                }
-            }
-        }
+    /// `matrix.png/.svg` (the success matrix, labelled) and `stages.png/.svg` (All and
+    /// forgetting per stage, with axes and a legend).
+    pub fn write_figures(&self, dir: &Path) -> Result<()> {
+        use super::plots::{save, MatrixFigure, Series, StagesFigure};
+        let name = format!("{} / {} / seed {}", setting_label(self), self.method, self.seed);
+        save(&MatrixFigure { matrix: &self.matrix, title: format!("success (%) - {name}") }, &dir.join("matrix"))?;
+        let one = |v: f64| v.is_finite().then_some(Estimate { mean: v, n: 1, half: None });
+        let all = Series { label: "All".into(), points: self.metrics.all_per_stage.iter().map(|v| one(*v)).collect() };
+        let forg = Series {
+            label: "forgetting".into(),
+            points: self.metrics.forgetting_per_stage.iter().map(|v| v.and_then(one)).collect(),
+        };
+        let fig = StagesFigure {
+            title: name,
+            panels: vec![("All and forgetting after each stage".into(), "percent".into(), vec![all, forg])],
+        };
+        save(&fig, &dir.join("stages"))
     }
-    crate::viz::write_png(path, w, h, &img)?;
-    Ok(())
-}
-
-/// All (blue) and forgetting (red) per stage, 0-100 on the y axis.
-pub fn stage_plot(x: &Metrics, path: &Path) -> Result<()> {
-    let (w, h, pad) = (320usize, 200usize, 16usize);
-    let mut img = vec![255u8; w * h * 3];
-    let mut put = |px: usize, py: usize, c: [u8; 3]| {
-        if px < w && py < h {
-            let i = (py * w + px) * 3;
-            img[i..i + 3].copy_from_slice(&c);
-        }
-    };
-    for px in pad..w - pad {
-        put(px, h - pad, [0, 0, 0]);
-    }
-    for py in pad..h - pad {
-        put(pad, py, [0, 0, 0]);
-    }
-    let n = x.all_per_stage.len();
-    let xs = |m: usize| pad + if n > 1 { m * (w - 2 * pad) / (n - 1) } else { (w - 2 * pad) / 2 };
-    let ys = |v: f64| h - pad - ((v.clamp(0.0, 100.0) / 100.0) * (h - 2 * pad) as f64) as usize;
-    let series: [(Vec<Option<f64>>, [u8; 3]); 2] = [
-        (x.all_per_stage.iter().map(|v| v.is_finite().then_some(*v)).collect(), [30, 90, 200]),
-        (x.forgetting_per_stage.clone(), [200, 40, 40]),
-    ];
-    for (vals, c) in series {
-        let pts: Vec<(usize, usize)> = vals.iter().enumerate().filter_map(|(m, v)| v.map(|v| (xs(m), ys(v)))).collect();
-        for p in &pts {
-            for dx in 0..5 {
-                for dy in 0..5 {
-                    put(p.0 + dx - 2, p.1 + dy - 2, c);
-                }
-            }
-        }
-        for win in pts.windows(2) {
-            let (a, b) = (win[0], win[1]);
-            let steps = a.0.abs_diff(b.0).max(a.1.abs_diff(b.1)).max(1);
-            for s in 0..=steps {
-                let t = s as f64 / steps as f64;
-                put(
-                    (a.0 as f64 + t * (b.0 as f64 - a.0 as f64)) as usize,
-                    (a.1 as f64 + t * (b.1 as f64 - a.1 as f64)) as usize,
-                    c,
-                );
-            }
-        }
-    }
-    crate::viz::write_png(path, w, h, &img)?;
-    Ok(())
 }
 
 /// The paper's compute table over runs: trainable parameters (the first stage's, then the mean of
@@ -340,6 +286,76 @@ impl Group<'_> {
         let v: Vec<f64> = self.values(k).into_iter().map(|x| x.1).collect();
         Estimate::of(&v)
     }
+}
+
+/// The figures of `nbagent report`, per setting (and task order): `<setting>-stages.png/.svg`
+/// (All and forgetting after each stage, a line per method: the mean over its finished seeds and
+/// the 95% t-interval as a band) and `<setting>-methods.png/.svg` (the paper's five metrics as
+/// bars per method, with their intervals). Returns the files' stems.
+pub fn report_figures(runs: &[Results], out: &Path) -> Result<Vec<std::path::PathBuf>> {
+    use super::plots::{save, ComparisonFigure, Series, StagesFigure};
+    let done: Vec<&Results> = runs.iter().filter(|r| r.finished()).collect();
+    let mut settings: Vec<String> = done.iter().map(|r| setting_label(r)).collect();
+    settings.sort();
+    settings.dedup();
+    let mut methods: Vec<String> = done.iter().map(|r| r.method.clone()).collect();
+    methods.sort_by_key(|m| method_rank(m));
+    methods.dedup();
+    let mut written = Vec::new();
+    for s in &settings {
+        let groups: Vec<Group> = methods
+            .iter()
+            .filter_map(|m| {
+                let rs: Vec<&Results> =
+                    done.iter().copied().filter(|r| &setting_label(r) == s && &r.method == m).collect();
+                (!rs.is_empty()).then(|| Group { setting: s.clone(), method: m.clone(), runs: rs })
+            })
+            .collect();
+        let per_stage = |g: &Group, f: &dyn Fn(&Results, usize) -> Option<f64>| -> Series {
+            let stages = g.runs.iter().map(|r| r.metrics.all_per_stage.len()).max().unwrap_or(0);
+            let points = (0..stages)
+                .map(|m| {
+                    let v: Option<Vec<f64>> = g.runs.iter().map(|r| f(r, m)).collect();
+                    v.and_then(|v| Estimate::of(&v))
+                })
+                .collect();
+            Series { label: format!("{} (n={})", g.method, g.runs.len()), points }
+        };
+        let all: Vec<Series> = groups
+            .iter()
+            .map(|g| per_stage(g, &|r, m| r.metrics.all_per_stage.get(m).copied().filter(|v| v.is_finite())))
+            .collect();
+        let forg: Vec<Series> = groups
+            .iter()
+            .map(|g| per_stage(g, &|r, m| r.metrics.forgetting_per_stage.get(m).copied().flatten()))
+            .collect();
+        let band = "band: 95% t-interval over seeds";
+        let stages = StagesFigure {
+            title: format!("{s}: after each stage ({band})"),
+            panels: vec![
+                ("All (success over skills learned so far)".into(), "success (%)".into(), all),
+                ("forgetting".into(), "forgetting (%)".into(), forg),
+            ],
+        };
+        let file = s.replace(' ', "-");
+        let stem = out.join(format!("{file}-stages"));
+        save(&stages, &stem)?;
+        written.push(stem);
+        let bars = ComparisonFigure {
+            title: format!("{s}: mean over seeds, 95% t-interval"),
+            methods: groups
+                .iter()
+                .map(|g| {
+                    let label = format!("{} (n={})", g.method, g.runs.len());
+                    (label, PAPER_METRICS.map(|k| (metric_values(g.runs[0])[k].0.to_string(), g.estimate(k))).collect())
+                })
+                .collect(),
+        };
+        let stem = out.join(format!("{file}-methods"));
+        save(&bars, &stem)?;
+        written.push(stem);
+    }
+    Ok(written)
 }
 
 /// The comparison over runs, as `nbagent report` prints it: per method and setting the mean

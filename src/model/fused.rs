@@ -175,11 +175,27 @@ unsafe fn each_row_avx2<T: Real>(
     each_row(input, d_in, out, d_out, f)
 }
 
-pub(crate) fn has_avx2() -> bool {
+/// The widest kernels the fused ops may take: `NBAGENT_SIMD` = `scalar` (0), `avx2` (1) or
+/// `avx512` (2, the default: whatever the CPU has). For comparing the paths on one machine
+/// (`tests/simd.rs`); read once per process.
+pub(crate) fn simd_cap() -> u8 {
+    static CAP: std::sync::OnceLock<u8> = std::sync::OnceLock::new();
+    *CAP.get_or_init(|| match std::env::var("NBAGENT_SIMD").as_deref() {
+        Ok("scalar") => 0,
+        Ok("avx2") => 1,
+        Ok("avx512") | Err(_) => 2,
+        Ok(other) => {
+            eprintln!("warning: NBAGENT_SIMD={other:?} is not scalar, avx2 or avx512: ignored");
+            2
+        }
+    })
+}
+
+pub fn has_avx2() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *HAS.get_or_init(|| is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
+        *HAS.get_or_init(|| simd_cap() >= 1 && is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma"))
     }
     #[cfg(not(target_arch = "x86_64"))]
     false
@@ -998,7 +1014,7 @@ fn skip_transpose<T: Real>(wb: &[T], d: &SkipDims) -> Vec<T> {
 }
 
 /// Widths of the voxel skip that have a kernel (the feature loops unrolled to a constant length).
-pub const SKIP_WIDTHS: [usize; 5] = [4, 8, 16, 32, 64];
+pub use crate::config::model::SKIP_WIDTHS;
 
 /// `h = W x + b` for one voxel.
 #[inline(always)]
@@ -1220,11 +1236,11 @@ mod skip16 {
     }
 }
 
-pub(crate) fn has_avx512() -> bool {
+pub fn has_avx512() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         static HAS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-        *HAS.get_or_init(|| is_x86_feature_detected!("avx512f") && has_avx2())
+        *HAS.get_or_init(|| simd_cap() >= 2 && is_x86_feature_detected!("avx512f") && has_avx2())
     }
     #[cfg(not(target_arch = "x86_64"))]
     false

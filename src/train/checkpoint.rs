@@ -43,6 +43,11 @@ pub fn dir_name(stage: usize, iteration: u64) -> String {
     format!("stage{stage}-iter{iteration:07}")
 }
 
+/// The checkpoint directory of (stage, iteration) in run directory `root`.
+pub fn stage_dir(root: &Path, stage: usize, iteration: u64) -> PathBuf {
+    root.join("checkpoints").join(dir_name(stage, iteration))
+}
+
 fn safetensors_bytes(map: &BTreeMap<String, Tensor>) -> Result<Vec<u8>> {
     let data: Vec<(String, Tensor)> = map.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
     let mut views = Vec::with_capacity(data.len());

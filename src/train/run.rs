@@ -436,6 +436,7 @@ fn write_results(
 /// Train every stage of `setting` (or continue a killed run with `resume`), evaluating after
 /// each stage.
 pub fn train(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
+    crate::sim::tasks::check_setting(setting)?;
     let cfg = setting.model_config()?;
     if cfg.lang_dim != crate::lang::DIM {
         bail!("model lang_dim = {} but the text encoder gives {} features", cfg.lang_dim, crate::lang::DIM);

@@ -118,6 +118,32 @@ pub fn rotation_of_bins(bins: [usize; 3]) -> Rotation {
     Rotation::from_euler(EulerRot::ZYX, a[2], a[1], a[0])
 }
 
+/// The expert as a voxel policy would act it out: every keyframe's position snapped to the
+/// centre of its voxel in a grid of `voxel` metres whose alignment is drawn once per episode
+/// (`offset`, each in `[0, voxel)`: augmentation and scene placement make every alignment
+/// occur), its rotation snapped to the 5-degree bins. Run closed loop (stopping at the first
+/// successful step) it is the ceiling a policy with a perfect voxel classifier reaches, and the
+/// task designs keep it high at the CPU default's 32^3 grid (`tests/sim.rs`).
+pub fn quantised_expert(
+    ep: &mut crate::sim::tasks::Episode,
+    voxel: f32,
+    offset: [f32; 3],
+) -> crate::sim::tasks::EpisodeResult {
+    let actions: Vec<KeyframeAction> = ep.expert_actions().into_iter().map(|a| quantised(a, voxel, offset)).collect();
+    ep.run_actions(&actions, true, &mut |_, _| {})
+}
+
+/// `a` as a voxel policy could name it: the position snapped to the centre of its voxel (side
+/// `voxel`, the grid shifted by `offset`), the rotation to its 5-degree bins.
+pub fn quantised(mut a: KeyframeAction, voxel: f32, offset: [f32; 3]) -> KeyframeAction {
+    for (i, o) in offset.iter().enumerate() {
+        let x = a.position[i] + o;
+        a.position[i] = (x / voxel).floor() * voxel + voxel / 2.0 - o;
+    }
+    a.rotation = rotation_of_bins(rotation_bins(a.rotation));
+    a
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

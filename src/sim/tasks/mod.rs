@@ -241,10 +241,21 @@ impl Episode {
     /// Closed loop, one action at a time: run `a`, stopping at the first successful step.
     /// `Ok(true)` on success; an executor refusal is returned as the error (the episode ends).
     pub fn step_action(&mut self, a: &KeyframeAction) -> Result<bool, ExecError> {
+        self.step_action_watched(a, &mut |_| {})
+    }
+
+    /// `step_action`, calling `watch` after every physics step (e.g. to film the motion between
+    /// keyframes); watching changes nothing in the world.
+    pub fn step_action_watched(
+        &mut self,
+        a: &KeyframeAction,
+        watch: &mut dyn FnMut(&World),
+    ) -> Result<bool, ExecError> {
         let task = &mut self.task;
         let mut done = false;
         Executor::execute(&mut self.world, a, &mut |w| {
             task.step(w);
+            watch(w);
             if task.success(w) {
                 done = true;
                 Control::Stop
@@ -257,9 +268,15 @@ impl Episode {
 
     /// After the last closed-loop action: let the scene settle for `TAIL_STEPS`, checking success.
     pub fn settle(&mut self) -> bool {
+        self.settle_watched(&mut |_| {})
+    }
+
+    /// `settle`, calling `watch` after every physics step.
+    pub fn settle_watched(&mut self, watch: &mut dyn FnMut(&World)) -> bool {
         for _ in 0..TAIL_STEPS {
             self.world.step();
             self.task.step(&mut self.world);
+            watch(&self.world);
             if self.task.success(&self.world) {
                 return true;
             }
@@ -289,16 +306,9 @@ impl Episode {
             .collect()
     }
 
-    /// The expert as a voxel policy would act it out: every keyframe's position snapped to the
-    /// centre of its voxel in a grid of `voxel` metres whose alignment is drawn once per episode
-    /// (`offset`, each in `[0, voxel)`: augmentation and scene placement make every alignment
-    /// occur), its rotation snapped to the 5-degree bins; closed loop, stopping at the first
-    /// successful step. This is the ceiling a policy with a perfect voxel classifier reaches, and
-    /// the task designs keep it high at the CPU default's 32^3 grid (`tests/sim.rs`).
-    pub fn run_expert_quantised(&mut self, voxel: f32, offset: [f32; 3]) -> EpisodeResult {
-        let actions: Vec<KeyframeAction> =
-            self.task.expert(&self.world).into_iter().map(|a| quantised(a, voxel, offset)).collect();
-        self.run_actions(&actions, true, &mut |_, _| {})
+    /// The scripted expert's keyframe actions from the current scene (without running them).
+    pub fn expert_actions(&self) -> Vec<KeyframeAction> {
+        self.task.expert(&self.world)
     }
 
     /// Run the scripted expert to its last keyframe (a demonstration).
@@ -308,16 +318,22 @@ impl Episode {
     }
 }
 
-/// `a` as a voxel policy could name it: the position snapped to the centre of its voxel (side
-/// `voxel`, the grid shifted by `offset`), the rotation to its 5-degree bins.
-pub fn quantised(mut a: KeyframeAction, voxel: f32, offset: [f32; 3]) -> KeyframeAction {
-    use crate::voxel::action::{rotation_bins, rotation_of_bins};
-    for (i, o) in offset.iter().enumerate() {
-        let x = a.position[i] + o;
-        a.position[i] = (x / voxel).floor() * voxel + voxel / 2.0 - o;
+/// Every skill `setting` names is one of [`ALL`] (the config layer knows no skills).
+pub fn check_setting(setting: &crate::config::Setting) -> Result<(), crate::config::ConfigError> {
+    let src = crate::config::Source(std::path::PathBuf::from(format!("setting {}", setting.name)));
+    for (i, st) in setting.stages.iter().enumerate() {
+        for sk in &st.skills {
+            if lookup(sk).is_err() {
+                let names: Vec<&str> = ALL.iter().map(|s| s.name).collect();
+                return Err(src.invalid(
+                    &format!("stages[{i}].skills"),
+                    format!("{sk:?}"),
+                    &format!("a skill name: {}", names.join(", ")),
+                ));
+            }
+        }
     }
-    a.rotation = rotation_of_bins(rotation_bins(a.rotation));
-    a
+    Ok(())
 }
 
 #[cfg(test)]
