@@ -17,7 +17,7 @@ use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use nbagent::config::setting::load_model;
 use nbagent::model::policy::Policy;
 use nbagent::train::data::synthetic_samples;
-use nbagent::train::run::batch_grads;
+use nbagent::train::step::batch_grads;
 use nbagent::train::{Lamb, LambConfig};
 use std::time::Instant;
 

@@ -4,7 +4,7 @@
 //! README's Benchmarks are from `perf record target/release/examples/step_speed 50 1`.
 use nbagent::config::setting::load_model;
 use nbagent::model::policy::Policy;
-use nbagent::train::run::batch_grads;
+use nbagent::train::step::batch_grads;
 use nbagent::train::{Lamb, LambConfig};
 use std::time::Instant;
 

@@ -7,6 +7,7 @@ pub mod cli;
 pub mod config;
 pub mod data;
 pub mod eval;
+pub mod experiment;
 pub mod lang;
 pub mod model;
 pub mod provenance;

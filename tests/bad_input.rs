@@ -152,6 +152,11 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["eval", "--checkpoint", "runs/other/checkpoints/stage1-iter0000003"], "runs/other"),
         (&["eval", "--run", "runs/ok", "--checkpoint", ckpt], "exactly one"),
         (&["eval", "--run", "runs/nothing"], "runs/nothing"),
+        (&["eval", "--runs", "nowhere"], "nowhere"),
+        (&["eval", "--checkpoint", ckpt, "--max-actions", "0"], "--max-actions 0"),
+        (&["eval", "--checkpoint", ckpt, "--routing", "random"], "random"),
+        (&["eval", "--run", "runs/ok", "--gif", "films"], "--gif"),
+        (&["train", "--setting", "5-9"], "no setting named \"5-9\""),
         // demos
         (&["demos", "--suite", "kitchen", "--skills", skills, "--episodes", "0", "--out", "data"], "--episodes 0"),
         (&["demos", "--suite", "kitchen", "--episodes", "100000000", "--out", "data"], "--episodes 100000000"),

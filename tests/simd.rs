@@ -10,7 +10,7 @@ use nbagent::model::policy::Policy;
 use nbagent::strategy::joint::Joint;
 use nbagent::train::data::synthetic_samples;
 use nbagent::train::lamb::{Lamb, LambConfig};
-use nbagent::train::run::batch_grads;
+use nbagent::train::step::batch_grads;
 use std::process::Command;
 
 /// Loss terms and every gradient, flattened in the optimiser's order.

@@ -132,6 +132,12 @@ fn a_killed_run_resumes_to_the_same_bits() {
     let o = train(dir, &bigger, "straight", &["--resume"]);
     assert_eq!(o.status.code(), Some(2));
     assert_eq!(final_weights(dir, "straight"), before);
+
+    // `eval` naming no run evaluates the most recent one (here "killed") and says which
+    let o = nbagent(&["eval", "--runs", ".", "--episodes", "1"], dir);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(text(&o).contains("evaluating the most recent run: ./killed"), "{}", text(&o));
+    assert!(dir.join("killed/reeval/matrix.csv").is_file());
 }
 
 #[test]

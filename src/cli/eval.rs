@@ -2,9 +2,11 @@
 //! and reports) or one checkpoint; `nbagent metrics`: the paper's metrics of a matrix a user
 //! brings; `nbagent report`: the comparison table over runs.
 
-use crate::config::setting::Setting;
+use crate::config::setting::Routing;
 use crate::eval::metrics::{round1, Matrix};
 use crate::eval::report::{comparison, Results};
+use crate::experiment::results::run_setting;
+use crate::experiment::EvalPlan;
 use crate::lang::TextEncoder;
 use crate::model::policy::Policy;
 use crate::train::checkpoint;
@@ -32,16 +34,19 @@ pub struct EvalArgs {
     pub gif: Option<PathBuf>,
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
+    /// Most actions per episode (default: the setting's; 25 for a checkpoint outside a run).
+    #[arg(long)]
+    pub max_actions: Option<usize>,
+    /// How instructions reach SEP's slots: bank (the skill bank, as the paper) or oracle (the
+    /// slot the skill opened; a control). Default: the setting's.
+    #[arg(long, value_parser = ["bank", "oracle"])]
+    pub routing: Option<String>,
+    /// With neither --run nor --checkpoint: evaluate the most recent run under this folder.
+    #[arg(long, default_value = "runs")]
+    pub runs: PathBuf,
     /// Episodes evaluated side by side.
     #[arg(long, default_value_t = 2)]
     pub threads: usize,
-}
-
-fn run_setting(run: &Path) -> Result<Setting> {
-    let p = run.join("setting.json");
-    let text = std::fs::read_to_string(&p)
-        .with_context(|| format!("{} is not a run directory (no setting.json)", run.display()))?;
-    serde_json::from_str(&text).with_context(|| format!("{}: not a setting", p.display()))
 }
 
 /// The policy of a checkpoint and the skill that opened each of its SEP slots (for oracle routing).
@@ -58,122 +63,122 @@ pub fn run(a: EvalArgs) -> Result<i32> {
             bail!("--episodes {n}: give 1 to 10000");
         }
     }
+    if let Some(n) = a.max_actions {
+        if !(1..=1000).contains(&n) {
+            bail!("--max-actions {n}: give 1 to 1000");
+        }
+    }
     for sk in &a.skills {
         crate::sim::tasks::lookup(sk)?;
     }
+    let change = crate::experiment::PlanOverride {
+        episodes: a.episodes,
+        max_actions: a.max_actions,
+        routing: a.routing.as_deref().map(|r| if r == "oracle" { Routing::Oracle } else { Routing::Bank }),
+    };
+    if a.gif.is_some() && a.checkpoint.is_none() {
+        bail!("--gif films one checkpoint's rollouts: give --checkpoint DIR");
+    }
+    let latest;
+    let (run, checkpoint) = match (&a.run, &a.checkpoint) {
+        (None, None) => {
+            latest = crate::experiment::latest_run(&a.runs)?;
+            println!("evaluating the most recent run: {}", latest.display());
+            (Some(&latest), None)
+        }
+        (r, c) => (r.as_ref(), c.as_ref()),
+    };
     crate::util::set_compute_threads(a.threads);
     let sim = crate::config::SimConfig::default_preset();
     let cache = crate::lang::cache_dir(a.cache_dir.as_deref());
-    match (&a.run, &a.checkpoint) {
-        (Some(run), None) => {
-            let setting = run_setting(run)?;
-            let mut evals = Vec::new();
-            for (m, st) in setting.stages.iter().enumerate() {
-                let dir = run.join("checkpoints").join(checkpoint::dir_name(m, st.iterations));
-                if !dir.join("state.json").is_file() {
-                    break;
-                }
-                let (policy, owners) = load_checkpoint(&dir)?;
-                let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
-                let skills = if a.skills.is_empty() { setting.skills_in_order() } else { a.skills.clone() };
-                let mut row = Vec::new();
-                for sk in &skills {
-                    let oracle = owners.iter().position(|o| o == sk);
-                    let r = crate::eval::evaluate_skill(
-                        &policy,
-                        &enc,
-                        &sim,
-                        sk,
-                        a.episodes.unwrap_or(setting.eval.episodes),
-                        setting.eval.max_actions,
-                        a.threads,
-                        setting.routing,
-                        oracle,
-                    )?;
-                    println!("stage {} {sk}: {:.1}%", m + 1, r.success);
-                    row.push(r);
-                }
-                evals.push(row);
-            }
-            if evals.is_empty() {
-                bail!("{}: no finished stage to evaluate", run.display());
-            }
-            let m = crate::train::run::matrix_of(&setting, &evals);
-            let out = run.join("reeval");
-            std::fs::create_dir_all(&out)?;
-            crate::util::write_atomic(&out.join("matrix.csv"), m.to_csv().as_bytes())?;
-            crate::util::write_atomic(&out.join("evals.json"), &serde_json::to_vec_pretty(&evals)?)?;
-            if let Ok(x) =
-                (Matrix { stage_of: m.stage_of.iter().map(|&s| s.min(evals.len() - 1)).collect(), ..m.clone() })
-                    .metrics()
-            {
-                print_metrics(&x);
-            }
-            println!("written: {}", out.display());
-            Ok(0)
-        }
-        (None, Some(dir)) => {
-            let (policy, owners) = load_checkpoint(dir)?;
-            let enc = TextEncoder::load(&cache, policy.cfg.lang_len)?;
-            // inside a run directory, the run's setting gives the skills, the episode count, the
-            // action limit and the routing; a checkpoint on its own takes the paper's 25 and 25
-            let setting = match dir.parent().and_then(|p| p.parent()) {
-                Some(run) if run.join("setting.json").is_file() => Some(run_setting(run)?),
-                _ => None,
-            };
-            let skills = match (&setting, a.skills.is_empty()) {
-                (_, false) => a.skills.clone(),
-                (Some(s), true) => s.skills_in_order(),
-                (None, true) => {
-                    bail!("{}: not inside a run directory (no ../../setting.json): give --skills", dir.display())
-                }
-            };
-            let (episodes, max_actions, routing) = match &setting {
-                Some(s) => (a.episodes.unwrap_or(s.eval.episodes), s.eval.max_actions, s.routing),
-                None => (a.episodes.unwrap_or(25), 25, crate::config::setting::Routing::Bank),
-            };
-            let mut rows = Vec::new();
-            for sk in &skills {
-                let spec = crate::sim::tasks::lookup(sk)?;
-                let oracle = owners.iter().position(|o| o == sk);
-                let r = crate::eval::evaluate_skill(
-                    &policy,
-                    &enc,
-                    &sim,
-                    sk,
-                    episodes,
-                    max_actions,
-                    a.threads,
-                    routing,
-                    oracle,
-                )?;
-                println!("{sk}: {:.1}% of {} episodes", r.success, r.episodes.len());
-                if let Some(gdir) = &a.gif {
-                    std::fs::create_dir_all(gdir).with_context(|| format!("cannot create {}", gdir.display()))?;
-                    let mut film = crate::eval::film::Film::new(&sim);
-                    let o = crate::eval::rollout(
-                        &policy,
-                        &enc,
-                        &sim,
-                        spec,
-                        0,
-                        max_actions,
-                        routing,
-                        oracle,
-                        Some(&mut film),
-                    )?;
-                    debug_assert_eq!(Some(&o), r.episodes.first(), "filming changes nothing");
-                    let path = gdir.join(format!("{sk}.gif"));
-                    film.write_gif(&path)?;
-                    println!("  gif: {} ({} frames, test episode 0)", path.display(), film.frames.len());
-                }
-                rows.push(r);
-            }
-            crate::util::write_atomic(&dir.join("eval.json"), &serde_json::to_vec_pretty(&rows)?)?;
-            Ok(0)
-        }
+    match (run, checkpoint) {
+        (Some(run), None) => eval_run(&a, run, &sim, &cache, change),
+        (None, Some(dir)) => eval_checkpoint(&a, dir, &sim, &cache, change),
         _ => bail!("give exactly one of --run DIR or --checkpoint DIR"),
     }
+}
+
+/// Every stage of a run, as training evaluated it: writes `reeval/` in the run directory.
+fn eval_run(
+    a: &EvalArgs,
+    run: &Path,
+    sim: &crate::config::SimConfig,
+    cache: &Path,
+    change: crate::experiment::PlanOverride,
+) -> Result<i32> {
+    let skills = (!a.skills.is_empty()).then_some(a.skills.as_slice());
+    let re = crate::experiment::reevaluate(run, sim, cache, skills, change, a.threads)?;
+    let m = &re.matrix;
+    let out = run.join("reeval");
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
+    crate::util::write_atomic(&out.join("matrix.csv"), m.to_csv().as_bytes())?;
+    crate::util::write_atomic(&out.join("evals.json"), &serde_json::to_vec_pretty(&re.evals)?)?;
+    for (k, row) in re.evals.iter().enumerate() {
+        for r in row {
+            println!("stage {} {}: {:.1}%", k + 1, r.skill, r.success);
+        }
+    }
+    if let Ok(x) = m.learned_by(re.evals.len() - 1).metrics() {
+        print_metrics(&x);
+    }
+    println!("written: {}", out.display());
+    Ok(0)
+}
+
+/// One checkpoint: inside a run directory with the run's skills, episode count, action limit and
+/// routing; a checkpoint on its own with the paper's 25 episodes and 25 actions, routed by the
+/// bank, over `--skills`. Writes `eval.json` in the checkpoint and, with `--gif`, the films.
+fn eval_checkpoint(
+    a: &EvalArgs,
+    dir: &Path,
+    sim: &crate::config::SimConfig,
+    cache: &Path,
+    change: crate::experiment::PlanOverride,
+) -> Result<i32> {
+    let (policy, owners) = load_checkpoint(dir)?;
+    let setting = match dir.parent().and_then(|p| p.parent()) {
+        Some(run) if run.join("setting.json").is_file() => Some(run_setting(run)?),
+        _ => None,
+    };
+    let skills = match (&setting, a.skills.is_empty()) {
+        (_, false) => a.skills.clone(),
+        (Some(s), true) => s.skills_in_order(),
+        (None, true) => bail!("{}: not inside a run directory (no ../../setting.json): give --skills", dir.display()),
+    };
+    let plan = match &setting {
+        Some(s) => EvalPlan::of(s, a.threads),
+        None => EvalPlan { episodes: 25, max_actions: 25, routing: Routing::Bank, threads: a.threads },
+    }
+    .with(change);
+    let enc = TextEncoder::load(cache, policy.cfg.lang_len)?;
+    let mut rows = Vec::new();
+    for sk in &skills {
+        let oracle = owners.iter().position(|o| o == sk);
+        let r = crate::eval::evaluate_skill(
+            &policy,
+            &enc,
+            sim,
+            sk,
+            plan.episodes,
+            plan.max_actions,
+            plan.threads,
+            plan.routing,
+            oracle,
+        )?;
+        println!("{sk}: {:.1}% of {} episodes", r.success, r.episodes.len());
+        if let Some(gdir) = &a.gif {
+            std::fs::create_dir_all(gdir).with_context(|| format!("cannot create {}", gdir.display()))?;
+            let spec = crate::sim::tasks::lookup(sk)?;
+            let mut film = crate::eval::film::Film::new(sim);
+            crate::eval::rollout(&policy, &enc, sim, spec, 0, plan.max_actions, plan.routing, oracle, Some(&mut film))?;
+            let path = gdir.join(format!("{sk}.gif"));
+            film.write_gif(&path)?;
+            println!("  gif: {} ({} frames, test episode 0)", path.display(), film.frames.len());
+        }
+        rows.push(r);
+    }
+    crate::util::write_atomic(&dir.join("eval.json"), &serde_json::to_vec_pretty(&rows)?)?;
+    Ok(0)
 }
 
 fn print_metrics(x: &crate::eval::metrics::Metrics) {

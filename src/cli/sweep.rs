@@ -7,7 +7,7 @@
 
 use super::train::{build_setting, default_run_dir, record_missing};
 use crate::eval::report::Results;
-use crate::train::run::{train, RunOptions};
+use crate::experiment::{run as train, RunOptions};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};

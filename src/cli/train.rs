@@ -1,7 +1,7 @@
-//! `nbagent train --setting NAME|PATH`: train a setting's stages (see `train::run`).
+//! `nbagent train --setting NAME|PATH`: train a setting's stages (see `experiment`).
 
 use crate::config::Setting;
-use crate::train::run::{train, RunOptions};
+use crate::experiment::{run as train, RunOptions};
 use anyhow::Result;
 use clap::Args;
 use std::path::PathBuf;

@@ -16,6 +16,22 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("long-5-1x12", include_str!("../../configs/settings/long-5-1x12.toml")),
 ];
 
+/// The paper's setting names, each naming one built-in setting: Kitchen's 5-5 and 5-1 (10
+/// skills), Living Room's 6-3 and 6-2 (12 skills), and the long run.
+pub const ALIASES: &[(&str, &str)] = &[
+    ("5-5", "kitchen-5-5"),
+    ("5-1", "kitchen-5-1"),
+    ("6-3", "living-6-3"),
+    ("6-2", "living-6-2"),
+    ("long", "long-5-1x12"),
+];
+
+/// The built-in setting a name or alias names, if any.
+pub fn preset_name(name: &str) -> Option<&'static str> {
+    let name = ALIASES.iter().find(|(a, _)| *a == name).map_or(name, |(_, n)| n);
+    PRESETS.iter().find(|(n, _)| *n == name).map(|(n, _)| *n)
+}
+
 /// The built-in model sizes, by name (`model = "cpu"`); a path to a TOML file also works.
 pub const MODELS: &[(&str, &str)] = &[
     ("tiny", include_str!("../../configs/model/tiny.toml")),
@@ -292,17 +308,21 @@ fn default_routing() -> Routing {
 impl Setting {
     /// `--setting NAME` (a preset) or a path to a TOML file.
     pub fn load(name_or_path: &str) -> Result<Setting, ConfigError> {
-        if let Some((_, text)) = PRESETS.iter().find(|(n, _)| *n == name_or_path) {
-            return Self::from_toml(text, &PathBuf::from(format!("configs/settings/{name_or_path}.toml")));
+        // the built-in settings by name or by the paper's name, then a path
+        if let Some(name) = preset_name(name_or_path) {
+            let text = PRESETS.iter().find(|(n, _)| *n == name).map(|p| p.1).unwrap_or_default();
+            return Self::from_toml(text, &PathBuf::from(format!("configs/settings/{name}.toml")));
         }
         let path = Path::new(name_or_path);
         if !path.exists() && !name_or_path.contains('/') && !name_or_path.ends_with(".toml") {
             let names: Vec<&str> = PRESETS.iter().map(|p| p.0).collect();
+            let aliases: Vec<String> = ALIASES.iter().map(|(a, n)| format!("{a} = {n}")).collect();
             return Err(ConfigError::Parse {
                 path: path.to_path_buf(),
                 message: format!(
-                    "no setting named {name_or_path:?}: built-in ones are {}, or give a path",
-                    names.join(", ")
+                    "no setting named {name_or_path:?}: built-in ones are {} (the paper's names: {}), or give a path",
+                    names.join(", "),
+                    aliases.join(", ")
                 ),
             });
         }
@@ -530,6 +550,11 @@ mod tests {
         assert!(err.contains("close_microwav") && err.contains("stages[0].skills"), "{err}");
         let err = Setting::from_toml(&base.replace("model = \"cpu\"", "model = \"huge\""), o).unwrap_err().to_string();
         assert!(err.contains("huge") && err.contains("tiny, cpu, paper"), "{err}");
+        // the paper's names name one setting each
+        for (alias, name) in ALIASES {
+            assert_eq!(Setting::load(alias).unwrap().name, *name);
+        }
+        assert_eq!(Setting::load("5-1").unwrap(), Setting::load("kitchen-5-1").unwrap());
         let err = Setting::load("kitchen-9-9").unwrap_err().to_string();
         assert!(err.contains("kitchen-joint"), "{err}");
         let err = Setting::from_toml(&format!("{base}\n[lwf]\ntau = 0\n"), o).unwrap_err().to_string();

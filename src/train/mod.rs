@@ -1,8 +1,10 @@
-//! Training: the optimiser (the loop, checkpoints and resume come with the policy).
+//! Training: one step (`step`: the batch's forward and backward over threads, SEP's routing,
+//! the schedule), the optimiser (`lamb`), the training data and batches (`data`) and checkpoints
+//! (`checkpoint`). The stage loop that uses them is `experiment`.
 
-pub mod lamb;
-
-pub use lamb::{Lamb, LambConfig};
 pub mod checkpoint;
 pub mod data;
-pub mod run;
+pub mod lamb;
+pub mod step;
+
+pub use lamb::{Lamb, LambConfig};

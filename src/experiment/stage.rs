@@ -1,0 +1,265 @@
+//! One stage: prepare it (its demos, the replay memory, the frozen teacher, SEP's slots for its
+//! instructions, the optimiser over what the strategy trains), then train its iterations with
+//! logs, progress and checkpoints.
+
+use super::start::Run;
+use crate::data::memory::{EpisodeRef, RandomSelection, ReplayMemory};
+use crate::model::policy::Policy;
+use crate::train::checkpoint;
+use crate::train::data::{load_skill, SkillData};
+use crate::train::lamb::Lamb;
+use crate::train::step::{batch_grads, lr_at, open_slots, route_batch, train_new_slots, LogLine, StageSummary};
+use anyhow::{bail, Context, Result};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// The replay memory after stages `0..m`: `per_skill` episodes of every skill learned so far,
+/// chosen by the seeded rule from its training episodes (deterministic, so a resumed run
+/// rebuilds the same memory).
+fn memory_after(
+    setting: &crate::config::setting::Setting,
+    m: usize,
+    cache: &BTreeMap<String, SkillData>,
+) -> Result<Option<ReplayMemory>> {
+    if setting.memory == 0 || m == 0 {
+        return Ok(None);
+    }
+    let rule = RandomSelection { seed: setting.seed };
+    let mut mem = ReplayMemory::new(setting.memory, &rule)?;
+    for st in &setting.stages[..m] {
+        for sk in &st.skills {
+            let cands: Vec<EpisodeRef> = cache[sk]
+                .episodes
+                .iter()
+                .map(|e| EpisodeRef { file: e.file.clone(), variation: e.variation, seed: e.seed })
+                .collect();
+            mem.add_skill(sk, &cands, &rule);
+        }
+    }
+    Ok(Some(mem))
+}
+
+/// The memory's episodes as training data, per skill in the order they were learned.
+fn memory_data(mem: &ReplayMemory, cache: &BTreeMap<String, SkillData>) -> Vec<SkillData> {
+    mem.order
+        .iter()
+        .map(|sk| {
+            let keep: Vec<&PathBuf> = mem.skills[sk].iter().map(|r| &r.file).collect();
+            SkillData {
+                skill: sk.clone(),
+                episodes: cache[sk].episodes.iter().filter(|e| keep.contains(&&e.file)).cloned().collect(),
+            }
+        })
+        .collect()
+}
+
+/// A prepared stage.
+pub struct Stage {
+    /// The replay memory's episodes (empty without replay).
+    memory: Vec<SkillData>,
+    /// The previous stage's final weights, frozen (for the strategies that distil).
+    teacher: Option<Policy>,
+    opt: Lamb,
+}
+
+/// Prepare stage `m`: load its skills' demos into `cache`, build and save the replay memory,
+/// load the teacher, open SEP's slots for the stage's instructions (at its first iteration) and
+/// build the optimiser over what the strategy trains (with its moments on a resume mid-stage).
+pub fn prepare(run: &mut Run, cache: &mut BTreeMap<String, SkillData>, m: usize) -> Result<Stage> {
+    let (setting, opts) = (run.setting, run.opts);
+    let st = &setting.stages[m];
+    let needed: Vec<String> = setting.stages[..=m].iter().flat_map(|s| s.skills.clone()).collect();
+    for sk in &needed {
+        if !cache.contains_key(sk) {
+            cache.insert(sk.clone(), load_skill(&opts.data, sk, setting.episodes, opts.threads)?);
+        }
+    }
+    let mem = if run.strategy.replay() { memory_after(setting, m, cache)? } else { None };
+    let memory = mem.as_ref().map(|mm| memory_data(mm, cache)).unwrap_or_default();
+    if let Some(mm) = &mem {
+        mm.save(&opts.run_dir.join("memory.json"))?;
+    }
+    let teacher = if run.strategy.teacher() && m > 0 {
+        let mut tp = Policy::new(&run.cfg, run.strategy.sep(), 0)?;
+        let prev = &setting.stages[m - 1];
+        checkpoint::load_policy(&checkpoint::stage_dir(&opts.run_dir, m - 1, prev.iterations), &mut tp)?;
+        Some(tp)
+    } else {
+        None
+    };
+    if run.state.iteration == 0 && !run.state.stage_done {
+        let data: Vec<&SkillData> = st.skills.iter().map(|s| &cache[s]).collect();
+        open_slots(&mut run.policy, &data, &run.enc, m, &mut run.owners)?;
+    }
+    let bank = run.policy.bank.clone();
+    let strategy = &run.strategy;
+    let mut opt = Lamb::new(&run.policy.map, run.lamb, &|n| strategy.trainable(n, m, bank.as_ref()))?;
+    opt.threads = opts.threads;
+    if let Some(dir) = run.resumed_opt.take() {
+        checkpoint::load_optimizer(&dir, &mut opt, &run.state)?;
+    }
+    Ok(Stage { memory, teacher, opt })
+}
+
+/// Progress of a stage: an indicatif bar on a terminal; without one (a log file, a cluster job)
+/// a plain line every tenth of the stage.
+struct Progress {
+    bar: indicatif::ProgressBar,
+    plain: bool,
+    every: u64,
+    start: Instant,
+    first: u64,
+}
+
+impl Progress {
+    fn new(run: &Run, m: usize) -> Progress {
+        let (opts, stages) = (run.opts, run.setting.stages.len());
+        let iterations = run.setting.stages[m].iterations;
+        let bar = if opts.progress && run.state.iteration < iterations {
+            let b = indicatif::ProgressBar::new(iterations);
+            b.set_style(
+                indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg} {per_sec} eta {eta}")
+                    .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+                    .progress_chars("=> "),
+            );
+            b.set_prefix(format!("{}stage {}/{stages}", opts.label, m + 1));
+            b.set_position(run.state.iteration);
+            b
+        } else {
+            indicatif::ProgressBar::hidden()
+        };
+        Progress {
+            bar,
+            plain: opts.progress && !std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            every: (iterations / 10).max(1),
+            start: Instant::now(),
+            first: run.state.iteration,
+        }
+    }
+
+    fn update(&self, run: &Run, m: usize, loss: f64) {
+        let (it, total) = (run.state.iteration, run.setting.stages[m].iterations);
+        self.bar.set_position(it);
+        if self.plain && (it % self.every == 0 || it == total) {
+            let rate = (it - self.first) as f64 / self.start.elapsed().as_secs_f64().max(1e-9);
+            let eta = (total - it) as f64 / rate.max(1e-9);
+            eprintln!(
+                "{}stage {}/{}: {it}/{total} iterations, {rate:.2} it/s, eta {}, loss {loss:.3}",
+                run.opts.label,
+                m + 1,
+                run.setting.stages.len(),
+                crate::util::hms(eta)
+            );
+        }
+    }
+}
+
+/// Train stage `m`'s remaining iterations, logging every `log_every` and checkpointing every
+/// `checkpoint_every` and at the end. `Ok(false)` when `stop_after` stopped it (as if killed).
+pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillData>, m: usize) -> Result<bool> {
+    let (setting, opts) = (run.setting, run.opts);
+    let st = &setting.stages[m];
+    let t = &setting.train;
+    let data: Vec<&SkillData> = st.skills.iter().map(|s| &cache[s]).collect();
+    let mem_refs: Vec<&SkillData> = stage.memory.iter().collect();
+    let total_params = run.policy.total_params();
+    eprintln!(
+        "stage {}/{} ({}): {} skill(s) {:?}, {} iterations, memory of {} skill(s), {} of {} parameters train",
+        m + 1,
+        setting.stages.len(),
+        run.strategy.name(),
+        st.skills.len(),
+        st.skills,
+        st.iterations,
+        mem_refs.len(),
+        stage.opt.trainable(),
+        total_params
+    );
+    let progress = Progress::new(run, m);
+    let log_path = opts.run_dir.join("train_log.jsonl");
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&log_path)
+        .with_context(|| format!("cannot open {}", log_path.display()))?;
+    let mut window = Instant::now();
+    let mut window_iters = 0u64;
+    while run.state.iteration < st.iterations {
+        if opts.stop_after.is_some_and(|n| run.done_this_process >= n) {
+            progress.bar.abandon();
+            return Ok(false);
+        }
+        let it = run.state.iteration;
+        let mut rng = crate::util::rng_for(setting.seed, &format!("batch/{m}/{it}"));
+        let samples = run.batcher.draw(&mut rng, &data, &mem_refs, t.batch, t.augmentation(), &run.enc)?;
+        // slots that open now (Algorithm 2 on a sample whose instruction no key matches any more,
+        // e.g. after the EMA moved it) train from this step on, like the stage's others
+        let (codes, opened_now) =
+            route_batch(&mut run.policy, setting.routing, &samples, &data, &mem_refs, &mut run.owners, m);
+        let opt = &mut stage.opt;
+        train_new_slots(opt, &run.policy, &*run.strategy, m, &opened_now)?;
+        let (grads, p) = batch_grads(
+            &run.policy,
+            opt,
+            samples,
+            codes.as_deref(),
+            opts.threads,
+            &*run.strategy,
+            stage.teacher.as_ref(),
+        )?;
+        let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
+        let grad_norm = opt.step_with(&grads, lr, t.clip_norm)?;
+        let loss = p.iter().sum::<f64>();
+        if !loss.is_finite() {
+            bail!("stage {} iteration {it}: the loss is {loss}", m + 1);
+        }
+        run.state.iteration += 1;
+        run.done_this_process += 1;
+        window_iters += 1;
+        if run.state.iteration % t.log_every == 0 || run.state.iteration == st.iterations {
+            let it_s = window_iters as f64 / window.elapsed().as_secs_f64().max(1e-9);
+            let [trans, rot, grip, coll, extra] = p;
+            let line = LogLine {
+                stage: m,
+                iter: run.state.iteration,
+                loss,
+                trans,
+                rot,
+                grip,
+                coll,
+                extra,
+                lr,
+                grad_norm,
+                it_s,
+            };
+            writeln!(log, "{}", serde_json::to_string(&line)?)?;
+            progress.bar.set_message(format!("loss {loss:.3}"));
+            window = Instant::now();
+            window_iters = 0;
+        }
+        progress.update(run, m, loss);
+        let at_end = run.state.iteration == st.iterations;
+        if run.state.iteration % t.checkpoint_every == 0 || at_end {
+            if at_end {
+                run.summaries.push(StageSummary {
+                    stage: m,
+                    skills: st.skills.clone(),
+                    iterations: st.iterations,
+                    // at the stage's end: with any slot that opened during it
+                    trainable_params: stage.opt.trainable(),
+                    total_params,
+                    seconds: progress.start.elapsed().as_secs_f64(),
+                    final_loss: loss,
+                });
+            }
+            run.state.optimizer_steps = stage.opt.steps;
+            run.state.bank = run.policy.bank.clone();
+            run.state.extra = run.extra();
+            checkpoint::save(&opts.run_dir, &run.policy, &stage.opt, &run.state)?;
+        }
+    }
+    progress.bar.finish_and_clear();
+    Ok(true)
+}

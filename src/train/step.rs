@@ -1,0 +1,321 @@
+//! One training step and what it is made of: the batch's forward and backward split over
+//! threads (`batch_grads`), SEP's routing of the batch and the slots it opens, the learning-rate
+//! schedule, the log line of an iteration. The stage loop that calls it (start or resume, prepare
+//! a stage, train it, evaluate it, write results) is `experiment`.
+
+use super::data::{to_batch, SkillData};
+use super::lamb::Lamb;
+use crate::config::setting::{Routing, Schedule};
+use crate::lang::TextEncoder;
+use crate::model::perceiver::{q_loss_parts_soft, Group};
+use crate::model::policy::Policy;
+use crate::model::sep::Codes;
+use crate::strategy::{LossInput, Strategy};
+use anyhow::Result;
+use candle_core::Device;
+use std::path::Path;
+
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+/// What one trained stage reports.
+pub struct StageSummary {
+    pub stage: usize,
+    pub skills: Vec<String>,
+    pub iterations: u64,
+    pub trainable_params: usize,
+    pub total_params: usize,
+    pub seconds: f64,
+    pub final_loss: f64,
+}
+
+/// One line of `train_log.jsonl`.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct LogLine {
+    pub stage: usize,
+    pub iter: u64,
+    pub loss: f64,
+    pub trans: f64,
+    pub rot: f64,
+    pub grip: f64,
+    pub coll: f64,
+    /// The strategy's extra loss (SRD for NBAgent), already weighted.
+    pub extra: f64,
+    pub lr: f64,
+    pub grad_norm: f64,
+    pub it_s: f64,
+}
+
+/// Forward and backward of one batch split over `workers` threads (data parallel, each on
+/// single-threaded candle ops). Each part's loss is weighted by its share of the batch, so the
+/// summed gradients are those of the whole batch's mean loss. Parts are summed in a fixed order:
+/// the same thread count gives the same bits. Returns the gradients in `opt.params` order and the
+/// batch's four loss terms.
+pub fn batch_grads(
+    policy: &Policy,
+    opt: &Lamb,
+    samples: Vec<super::data::Sample>,
+    codes: Option<&[usize]>,
+    workers: usize,
+    strategy: &dyn Strategy,
+    teacher: Option<&Policy>,
+) -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
+    let cfg = &policy.cfg;
+    let b = samples.len();
+    let memory_in_batch = samples.iter().filter(|s| s.memory).count();
+    let w = workers.clamp(1, b.max(1));
+    let dev = Device::Cpu;
+    // contiguous chunks, sizes differing by at most one
+    let mut chunks: Vec<(Vec<super::data::Sample>, Option<Vec<usize>>)> = Vec::with_capacity(w);
+    let mut it = samples.into_iter();
+    let mut start = 0;
+    for k in 0..w {
+        let n = b / w + usize::from(k < b % w);
+        let part: Vec<_> = it.by_ref().take(n).collect();
+        chunks.push((part, codes.map(|c| c[start..start + n].to_vec())));
+        start += n;
+    }
+    // the stage's frozen parameters get no gradient (nor does anything that only they need)
+    let frozen = opt.frozen_ids();
+    let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
+        let share = part.len() as f64 / b as f64;
+        let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
+        let batch = to_batch(part, cfg.grid, cfg.action_grid(), cfg.lang_len, &dev)?;
+        let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
+        // one pass, or coarse-to-fine's two with their losses summed (the same four terms)
+        let mut passes = vec![(&batch.voxels, &batch.targets)];
+        if let Some((v, t)) = &batch.fine {
+            passes.push((v, t));
+        }
+        let mut loss: Option<candle_core::Tensor> = None;
+        let mut part_v = [0f64; 4];
+        let mut extra_v = 0.0;
+        for (level, (voxels, targets)) in passes.into_iter().enumerate() {
+            let at = Some(&targets.voxel);
+            let out = policy.model.forward_level(voxels, &batch.proprio, &batch.lang, codes.as_ref(), at, level)?;
+            let parts = q_loss_parts_soft(&out, targets, cfg.trans_sigma)?;
+            let mut l = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
+            for (v, t) in part_v.iter_mut().zip(&parts) {
+                *v += t.to_scalar::<f32>()? as f64 * share;
+            }
+            // the teacher only where the strategy's loss will read it
+            let t_out = match teacher {
+                Some(t) if strategy.distils(&memory) => Some(t.model.forward_level(
+                    voxels,
+                    &batch.proprio,
+                    &batch.lang,
+                    codes.as_ref(),
+                    at,
+                    level,
+                )?),
+                _ => None,
+            };
+            let extra = strategy.extra_loss(&LossInput {
+                student: &out,
+                teacher: t_out.as_ref(),
+                memory: &memory,
+                memory_in_batch,
+                batch: b,
+            })?;
+            if let Some(e) = extra {
+                extra_v += e.to_scalar::<f32>()? as f64;
+                l = (l + e)?;
+            }
+            loss = Some(match loss {
+                None => l,
+                Some(acc) => (acc + l)?,
+            });
+        }
+        let loss = loss.expect("at least one pass");
+        let grads = opt.collect(&loss.backward_with_frozen(frozen)?);
+        let p = [part_v[0], part_v[1], part_v[2], part_v[3], extra_v];
+        Ok((grads, p))
+    };
+    let results: Vec<Result<_>> = if w == 1 {
+        chunks.into_iter().map(work).collect()
+    } else {
+        std::thread::scope(|s| {
+            let hs: Vec<_> = chunks.into_iter().map(|c| s.spawn(|| work(c))).collect();
+            hs.into_iter()
+                .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked"))))
+                .collect()
+        })
+    };
+    let mut total: Option<(Vec<Option<candle_core::Tensor>>, [f64; 5])> = None;
+    for r in results {
+        let (g, p) = r?;
+        total = Some(match total {
+            None => (g, p),
+            Some((mut acc, mut ap)) => {
+                for (a, x) in acc.iter_mut().zip(g) {
+                    *a = match (a.take(), x) {
+                        (Some(a), Some(x)) => Some((a + x)?),
+                        (a, x) => a.or(x),
+                    };
+                }
+                for (a, x) in ap.iter_mut().zip(p) {
+                    *a += x;
+                }
+                (acc, ap)
+            }
+        });
+    }
+    total.ok_or_else(|| anyhow::anyhow!("an empty batch"))
+}
+
+/// Learning rate at iteration `it` of a stage of `total`.
+pub fn lr_at(base: f64, schedule: Schedule, warmup: u64, it: u64, total: u64) -> f64 {
+    let warm = if warmup > 0 && it < warmup { (it + 1) as f64 / warmup as f64 } else { 1.0 };
+    let decay = match schedule {
+        Schedule::Constant => 1.0,
+        Schedule::Cosine => {
+            let span = total.saturating_sub(warmup).max(1) as f64;
+            let t = it.saturating_sub(warmup) as f64 / span;
+            0.5 * (1.0 + (std::f64::consts::PI * t.min(1.0)).cos())
+        }
+    };
+    base * warm * decay
+}
+
+/// Open slots for the instructions of a stage's demos before training, in a fixed order, so the
+/// optimiser knows from its first step which slots it trains (Algorithm 2 over the stage's
+/// instructions; during training the bank keeps updating by Eq. 12 per sample). Records which
+/// skill opened each slot.
+pub fn open_slots(
+    policy: &mut Policy,
+    data: &[&SkillData],
+    enc: &TextEncoder,
+    stage: usize,
+    owners: &mut Vec<String>,
+) -> Result<()> {
+    let Some(bank) = policy.bank.as_mut() else { return Ok(()) };
+    for sd in data {
+        for ep in &sd.episodes {
+            if bank.learn(&enc.encode(&ep.instruction)?.sentence, stage).opened {
+                owners.push(sd.skill.clone());
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Add the variables of SEP slots that opened during stage `m`'s training to the optimiser (the
+/// strategy decides whether they train), so a slot trains in the stage that opens it wherever in
+/// the stage that happens. (Before this, a slot opened after the stage's first step was never
+/// trained, and `--resume` of such a run failed on its missing moments.)
+pub fn train_new_slots(
+    opt: &mut Lamb,
+    policy: &Policy,
+    strategy: &dyn Strategy,
+    m: usize,
+    opened: &[usize],
+) -> Result<()> {
+    if opened.is_empty() {
+        return Ok(());
+    }
+    let bank = policy.bank.as_ref();
+    opt.extend(&policy.map, &|n| match Group::of(n) {
+        Group::Slot(h) => opened.contains(&h) && strategy.trainable(n, m, bank),
+        _ => false,
+    })?;
+    Ok(())
+}
+
+/// SEP's slot for each sample of a batch of stage `m`: with bank routing, Algorithm 2 on the
+/// sample's instruction (Eq. 12 moves the matched key; a sample no key matches opens a slot, whose
+/// owner is recorded and which is returned in the second list so it trains from this step on);
+/// with oracle routing, the slot its skill opened. `data` are the stage's skills and `memory` the
+/// replay memory's, in the order the batcher numbers them. `None` without a bank.
+pub fn route_batch(
+    policy: &mut Policy,
+    routing: Routing,
+    samples: &[super::data::Sample],
+    data: &[&SkillData],
+    memory: &[&SkillData],
+    owners: &mut Vec<String>,
+    m: usize,
+) -> (Option<Vec<usize>>, Vec<usize>) {
+    let mut opened_now: Vec<usize> = Vec::new();
+    let skill_of = |k: usize| if k < data.len() { &data[k].skill } else { &memory[k - data.len()].skill };
+    let codes = match policy.bank.as_mut() {
+        None => None,
+        Some(bank) => Some(match routing {
+            Routing::Bank => samples
+                .iter()
+                .map(|s| {
+                    let r = bank.learn(&s.lang.sentence, m);
+                    if r.opened {
+                        owners.push(skill_of(s.skill).clone());
+                        opened_now.push(r.code);
+                    }
+                    r.code
+                })
+                .collect(),
+            Routing::Oracle => {
+                samples.iter().map(|s| owners.iter().position(|o| o == skill_of(s.skill)).unwrap_or(0)).collect()
+            }
+        }),
+    };
+    (codes, opened_now)
+}
+
+/// Cut the log back to the lines up to (stage, iteration): a resumed run logs each iteration once.
+pub fn truncate_log(path: &Path, stage: usize, iter: u64) -> Result<()> {
+    if !path.exists() {
+        return Ok(());
+    }
+    let text = std::fs::read_to_string(path)?;
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<LogLine>(l).is_ok_and(|x| x.stage < stage || (x.stage == stage && x.iter <= iter))
+        })
+        .collect();
+    let mut out = kept.join("\n");
+    if !out.is_empty() {
+        out.push('\n');
+    }
+    crate::util::write_atomic(path, out.as_bytes())?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::train::data::synthetic_samples;
+    use crate::train::lamb::LambConfig;
+
+    #[test]
+    fn a_slot_opened_mid_stage_trains_in_that_stage() {
+        let cfg = crate::config::setting::load_model("tiny").unwrap();
+        let mut policy = Policy::new(&cfg, true, 0).unwrap();
+        let strategy = crate::strategy::nbagent::NbAgent { lambda: 0.2, tau: 2.0 };
+        let bank = policy.bank.as_mut().unwrap();
+        let mut l = vec![0.0f32; cfg.lang_dim];
+        l[0] = 1.0;
+        assert!(bank.learn(&l, 0).opened);
+        let bank = policy.bank.clone();
+        let mut opt =
+            Lamb::new(&policy.map, LambConfig::default(), &|n| strategy.trainable(n, 0, bank.as_ref())).unwrap();
+        // mid-stage, an instruction orthogonal to every key opens slot 1
+        let mut l2 = vec![0.0f32; cfg.lang_dim];
+        l2[1] = 1.0;
+        let r = policy.bank.as_mut().unwrap().learn(&l2, 0);
+        assert!(r.opened && r.code == 1);
+        let held = |opt: &Lamb| opt.params.iter().filter(|p| Group::of(&p.0) == Group::Slot(1)).count();
+        assert_eq!(held(&opt), 0);
+        train_new_slots(&mut opt, &policy, &strategy, 0, &[1]).unwrap();
+        assert!(held(&opt) > 0);
+        // one step on samples routed to it moves its latents
+        let get = |p: &Policy| {
+            p.map.data().lock().unwrap()["sep.latents.1"].as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        };
+        let before = get(&policy);
+        let samples = synthetic_samples(cfg.grid, cfg.lang_len, 2);
+        let (grads, _) = batch_grads(&policy, &opt, samples, Some(&[1, 1]), 1, &strategy, None).unwrap();
+        opt.step_with(&grads, 1e-2, 10.0).unwrap();
+        assert_ne!(before, get(&policy), "the new slot's latents did not train");
+        // a slot opened in an earlier stage is not added (it stays frozen)
+        let n = opt.params.len();
+        train_new_slots(&mut opt, &policy, &strategy, 1, &[0]).unwrap();
+        assert_eq!(opt.params.len(), n);
+    }
+}
