@@ -46,6 +46,29 @@ pub fn check_threads(n: usize) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A folder flag (`--run`, `--out`, `--data` ...): the folder, or the nearest part of its path
+/// that exists, must be a directory, so a command is refused before it starts rather than
+/// failing at its first write.
+pub fn check_dir_flag(flag: &str, path: &std::path::Path) -> anyhow::Result<()> {
+    let mut p = Some(path);
+    while let Some(q) = p {
+        if q.as_os_str().is_empty() {
+            break;
+        }
+        if let Ok(m) = std::fs::metadata(q) {
+            if !m.is_dir() {
+                if q == path {
+                    anyhow::bail!("{flag} {}: exists and is not a directory", path.display());
+                }
+                anyhow::bail!("{flag} {}: {} is a file, not a directory", path.display(), q.display());
+            }
+            return Ok(());
+        }
+        p = q.parent();
+    }
+    Ok(())
+}
+
 /// Seconds as `1h02m03s`, `2m03s` or `3s` (progress lines and summaries).
 pub fn hms(secs: f64) -> String {
     let t = if secs.is_finite() { secs.max(0.0).round() as u64 } else { 0 };

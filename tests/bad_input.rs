@@ -71,6 +71,24 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
     let ckpt = "runs/ok/checkpoints/stage1-iter0000003";
     assert!(dir.join(ckpt).join("model.safetensors").is_file());
 
+    // runs stopped mid-stage (as if killed), each with one damaged file: a resume must refuse
+    // before it cuts the log back or touches anything
+    for (name, damage) in [("badopt", "optimizer"), ("badstate", "state"), ("badlatest", "latest"), ("badprov", "prov")]
+    {
+        let run = format!("runs/{name}");
+        let o =
+            nbagent(&["train", "--setting", "tiny.toml", "--run", &run, "--threads", "2", "--stop-after", "3"], dir);
+        assert!(o.status.success(), "{}", text(&o));
+        let ck = dir.join(&run).join("checkpoints/stage0-iter0000002");
+        assert!(ck.join("optimizer.safetensors").is_file());
+        match damage {
+            "optimizer" => std::fs::write(ck.join("optimizer.safetensors"), b"not a safetensors file").unwrap(),
+            "state" => std::fs::write(ck.join("state.json"), b"{\"format\": 3").unwrap(),
+            "latest" => std::fs::write(dir.join(&run).join("checkpoints/LATEST"), b"stage5-iter0000009").unwrap(),
+            _ => std::fs::write(dir.join(&run).join("provenance.json"), b"nope").unwrap(),
+        }
+    }
+
     // settings that are each wrong in one key
     let variant = |name: &str, from: &str, to: &str| {
         assert!(SETTING.contains(from), "{from}");
@@ -91,6 +109,9 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
     std::fs::write(dir.join("dup.csv"), "stage,a,b,a\n1,1,2,3\n").unwrap();
     std::fs::write(dir.join("nan.csv"), "a,b\nnan,2\n").unwrap();
     std::fs::write(dir.join("ok.csv"), "a,b\n10,20\n").unwrap();
+    std::fs::write(dir.join("afile"), "a file where a folder is wanted").unwrap();
+    std::fs::write(dir.join("ragged.csv"), "a,b\n1,2,3\n").unwrap();
+    std::fs::write(dir.join("binary.csv"), [0xffu8, 0xfe, 0x00, 0x81]).unwrap();
     // a damaged run: results.json cut short, a checkpoint whose weights are cut short
     std::fs::create_dir_all(dir.join("runs/cut")).unwrap();
     let res = std::fs::read(dir.join("runs/ok/results.json")).unwrap();
@@ -143,6 +164,10 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["train", "--setting", "tiny.toml", "--run", "runs/ok", "--resume", "--threads", "1"], "--threads 2"),
         (&["train", "--setting", "other_lr.toml", "--run", "runs/ok", "--resume"], "another setting"),
         (&["train", "--setting", "tiny.toml", "--run", "runs/ok"], "already holds a run"),
+        (&["train", "--setting", "tiny.toml", "--run", "runs/badopt", "--resume"], "optimizer.safetensors"),
+        (&["train", "--setting", "tiny.toml", "--run", "runs/badstate", "--resume"], "state.json"),
+        (&["train", "--setting", "tiny.toml", "--run", "runs/badlatest", "--resume"], "LATEST"),
+        (&["train", "--setting", "tiny.toml", "--run", "runs/badprov", "--resume"], "provenance.json"),
         // eval
         (&["eval", "--checkpoint", ckpt, "--episodes", "0"], "--episodes 0"),
         (&["eval", "--checkpoint", ckpt, "--skills", "pick_up_mug"], "pick_up_mug"),
@@ -174,6 +199,8 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["metrics", "--matrix", "dup.csv", "--base", "1"], "named twice"),
         (&["metrics", "--matrix", "nothing.csv", "--base", "1"], "nothing.csv"),
         (&["metrics", "--matrix", "ok.csv", "--base", "0"], "--base 0"),
+        (&["metrics", "--matrix", "ragged.csv", "--base", "1"], "ragged.csv"),
+        (&["metrics", "--matrix", "binary.csv", "--base", "1"], "binary.csv"),
         (&["report", "--runs", "runs/none", "--out", "rep"], "runs/none"),
         (&["report", "--runs", "runs/cut", "--out", "rep"], "runs/cut/results.json"),
         (&["report", "--runs", "runs/ok", "--against", "icarl", "--out", "rep"], "--against \"icarl\""),
@@ -186,6 +213,18 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["sweep", "--settings", "tiny.toml", "--methods", "er,sgd"], "sgd"),
         (&["sweep", "--settings", "tiny.toml,neg_lambda.toml"], "srd.lambda"),
         (&["sweep", "--settings", "tiny.toml", "--threads", "0"], "--threads 0"),
+        // folder flags that name a file
+        (&["train", "--setting", "tiny.toml", "--run", "afile"], "--run afile"),
+        (&["train", "--setting", "tiny.toml", "--data", "afile/sub", "--run", "runs/new"], "afile"),
+        (&["sweep", "--settings", "tiny.toml", "--runs", "afile"], "--runs afile"),
+        (&["sweep", "--settings", "tiny.toml", "--results", "afile"], "--results afile"),
+        (
+            &["demos", "--suite", "kitchen", "--skills", "open_grill", "--episodes", "2", "--out", "afile"],
+            "--out afile",
+        ),
+        (&["eval", "--checkpoint", ckpt, "--gif", "afile"], "--gif afile"),
+        (&["report", "--runs", "runs/ok", "--out", "afile"], "--out afile"),
+        (&["render", "--skill", "open_grill", "--out", "afile"], "--out afile"),
         // render
         (&["render", "--skill", "open_fridge", "--out", "pics"], "open_fridge"),
         (&["render", "--skill", "tabletop", "--sim-config", "missing_sim.toml", "--out", "pics"], "missing_sim.toml"),

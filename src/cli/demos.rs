@@ -145,6 +145,7 @@ pub fn run(a: DemosArgs) -> anyhow::Result<i32> {
     let specs = select_skills(&a.suite, a.skills.as_deref())?;
     let base = split_seed_base(&a.split)?;
     Policy::parse(&a.policy)?;
+    crate::util::check_dir_flag("--out", &a.out)?;
     if let Some(n) = a.episodes {
         if !(1..=MAX_EPISODES).contains(&n) {
             bail!("--episodes {n}: give 1 to {MAX_EPISODES}");

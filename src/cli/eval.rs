@@ -58,6 +58,12 @@ fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>)> {
 
 pub fn run(a: EvalArgs) -> Result<i32> {
     crate::util::check_threads(a.threads)?;
+    if let Some(d) = &a.gif {
+        crate::util::check_dir_flag("--gif", d)?;
+    }
+    if let Some(d) = &a.cache_dir {
+        crate::util::check_dir_flag("--cache-dir", d)?;
+    }
     if let Some(n) = a.episodes {
         if !(1..=10_000).contains(&n) {
             bail!("--episodes {n}: give 1 to 10000");
@@ -219,6 +225,7 @@ pub struct ReportArgs {
 }
 
 pub fn report(a: ReportArgs) -> Result<i32> {
+    crate::util::check_dir_flag("--out", &a.out)?;
     let runs: Vec<Results> = a.runs.iter().map(|r| Results::read(&r.join("results.json"))).collect::<Result<_>>()?;
     if let Some(b) = &a.against {
         if !runs.iter().any(|r| &r.method == b) {

@@ -85,6 +85,7 @@ fn build_scene(cfg: &SimConfig, a: &RenderArgs) -> anyhow::Result<Built> {
 }
 
 pub fn run(a: RenderArgs) -> anyhow::Result<i32> {
+    crate::util::check_dir_flag("--out", &a.out)?;
     let mut cfg = SimConfig::load(a.sim_config.as_deref())?;
     if let Some(r) = a.resolution {
         if !(8..=2048).contains(&r) {

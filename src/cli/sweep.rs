@@ -128,6 +128,14 @@ pub fn state_of(dir: &Path) -> State {
 /// every setting and flag is checked before any run starts.
 pub fn plan(a: &SweepArgs) -> Result<Vec<Planned>> {
     crate::util::check_threads(a.threads)?;
+    crate::util::check_dir_flag("--runs", &a.runs)?;
+    crate::util::check_dir_flag("--data", &a.data)?;
+    if let Some(d) = &a.results {
+        crate::util::check_dir_flag("--results", d)?;
+    }
+    if let Some(d) = &a.cache_dir {
+        crate::util::check_dir_flag("--cache-dir", d)?;
+    }
     let seeds = parse_seeds(&a.seeds)?;
     let shard = a.shard.as_deref().map(parse_shard).transpose()?;
     let methods: Vec<Option<&str>> =

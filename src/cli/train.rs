@@ -114,6 +114,13 @@ pub fn default_run_dir(root: &std::path::Path, setting: &Setting) -> PathBuf {
 
 pub fn run(a: TrainArgs) -> Result<i32> {
     crate::util::check_threads(a.threads)?;
+    crate::util::check_dir_flag("--data", &a.data)?;
+    if let Some(d) = &a.run {
+        crate::util::check_dir_flag("--run", d)?;
+    }
+    if let Some(d) = &a.cache_dir {
+        crate::util::check_dir_flag("--cache-dir", d)?;
+    }
     crate::util::set_compute_threads(a.threads);
     let setting = build_setting(&a.setting, a.method.as_deref(), a.order, a.seed, a.iterations, a.eval_episodes)?;
     let sim = crate::config::SimConfig::load(a.sim_config.as_deref())?;
