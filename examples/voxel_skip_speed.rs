@@ -1,4 +1,4 @@
-//! Time of the fused voxel skip (`fused::voxel_skip`) on a batch of 4: 2048 tokens x P voxels x
+//! Time of the fused voxel skip (`kernels::voxel_skip`) on a batch of 4: 2048 tokens x P voxels x
 //! 10 channels, 16 features; forward, then forward + backward. P is 64 for the 32^3 CPU default
 //! (patches of 4^3) and 512 for a 64^3 grid in patches of 8^3. The last line prints bit patterns
 //! of the outputs and gradients, to check that a faster kernel computes the same bits.
@@ -19,7 +19,7 @@ fn main() {
     let mut bits = String::new();
     for _ in 0..5 {
         let t = std::time::Instant::now();
-        let y = nbagent::model::fused::voxel_skip(&x, wb.as_tensor(), g.as_tensor(), 0.02).unwrap();
+        let y = nbagent::kernels::voxel_skip(&x, wb.as_tensor(), g.as_tensor(), 0.02).unwrap();
         let t1 = t.elapsed();
         let w = Tensor::arange(0f32, y.elem_count() as f32, &dev).unwrap().reshape(y.shape()).unwrap();
         let gr = (&y * (w.sin().unwrap())).unwrap().sum_all().unwrap().backward().unwrap();

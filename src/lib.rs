@@ -8,6 +8,7 @@ pub mod config;
 pub mod data;
 pub mod eval;
 pub mod experiment;
+pub mod kernels;
 pub mod lang;
 pub mod model;
 pub mod provenance;

@@ -41,9 +41,9 @@ impl Provenance {
 
 /// The kernels `model::fused` and `train::lamb` pick at run time on this CPU.
 pub fn simd_level() -> &'static str {
-    if crate::model::fused::has_avx512() {
+    if crate::kernels::has_avx512() {
         "avx512"
-    } else if crate::model::fused::has_avx2() {
+    } else if crate::kernels::has_avx2() {
         "avx2"
     } else {
         "scalar"

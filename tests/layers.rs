@@ -27,7 +27,7 @@ const LAYERS: &[(&str, u32)] = &[
 
 /// Files over 800 lines today, with the most lines they may have (to be split, see the
 /// structure issue); every other file must stay at or under 800.
-const OVER: &[(&str, usize)] = &[("model/fused.rs", 1708), ("model/perceiver.rs", 1343)];
+const OVER: &[(&str, usize)] = &[("model/perceiver.rs", 1343)];
 const MAX_LINES: usize = 800;
 
 fn sources(dir: &Path, out: &mut Vec<std::path::PathBuf>) {

@@ -12,7 +12,7 @@
 //! Tasks are the (sample, head) pairs, split over rayon's threads: each task's arithmetic is the
 //! same whatever thread runs it, so the bits do not depend on the thread count.
 
-use super::fused::{max8, slice, sum8_zip, Real, PAR_MIN};
+use crate::kernels::{max8, slice, sum8_zip, Real, PAR_MIN};
 use candle_core::{
     backend::BackendStorage, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, Layout, Result, Shape, Tensor,
 };
@@ -121,7 +121,7 @@ fn buffer<T: Real>(len: usize, s: &Dims) -> Vec<T> {
     if s.n == 0 || s.m == 0 || s.d == 0 {
         vec![T::zero(); len]
     } else {
-        super::fused::filled_by_kernel(len)
+        crate::kernels::filled_by_kernel(len)
     }
 }
 
@@ -207,7 +207,7 @@ fn softmax_rows_best<T: Real>(rows: &mut [T], m: usize) {
         }
     }
     #[cfg(target_arch = "x86_64")]
-    if super::fused::has_avx512() {
+    if crate::kernels::has_avx512() {
         #[target_feature(enable = "avx512f,avx2,fma")]
         fn avx512<T: Real>(rows: &mut [T], m: usize) {
             each(rows, m)
@@ -217,7 +217,7 @@ fn softmax_rows_best<T: Real>(rows: &mut [T], m: usize) {
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    if super::fused::has_avx2() {
+    if crate::kernels::has_avx2() {
         #[target_feature(enable = "avx2,fma")]
         fn avx2<T: Real>(rows: &mut [T], m: usize) {
             each(rows, m)
@@ -242,7 +242,7 @@ fn softmax_grad_best<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
         }
     }
     #[cfg(target_arch = "x86_64")]
-    if super::fused::has_avx2() {
+    if crate::kernels::has_avx2() {
         #[target_feature(enable = "avx2,fma")]
         fn avx2<T: Real>(ds: &mut [T], p: &[T], m: usize, scale: T) {
             each(ds, p, m, scale)

@@ -2,7 +2,7 @@
 //!
 //! candle's fused `LayerNorm`/`layer_norm`/`rms_norm` and `softmax_last_dim` return no gradient
 //! (stack-notes: they use `apply_op*_no_bwd`, and `backward()` raises nothing), so the norm here
-//! and attention's softmax are our fused kernels with their own backward (`fused.rs`), and a
+//! and attention's softmax are our fused kernels with their own backward (`src/kernels/`), and a
 //! finite-difference test in f64 covers every layer.
 
 use super::sep::{AttnLora, Codes, Lora};
@@ -49,7 +49,7 @@ impl Module for Linear {
         let rows = x.elem_count() / k.max(1);
         let y = x.contiguous()?.reshape((rows, k))?.matmul(&self.weight.t()?)?;
         let y = match &self.bias {
-            Some(b) => super::fused::add_bias(&y, b)?,
+            Some(b) => crate::kernels::add_bias(&y, b)?,
             None => y,
         };
         let mut out = dims;
@@ -76,7 +76,7 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        super::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
+        crate::kernels::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 
@@ -93,7 +93,7 @@ impl LayerNorm {
 
 /// `Linear(dim -> 2 * hidden)`, then `a * gelu(g)` on the two halves (PerceiverIO's GEGLU).
 pub fn geglu(x: &Tensor) -> Result<Tensor> {
-    super::fused::geglu(x)
+    crate::kernels::geglu(x)
 }
 
 /// The feed-forward block: Linear -> GEGLU -> Linear.
@@ -279,8 +279,8 @@ mod tests {
 
     #[test]
     fn fused_softmax_and_geglu_gradients_are_right() {
-        grad_check(&|_vb| Ok(Box::new(|x: &Tensor| crate::model::fused::softmax_last(&(x * 3.0)?))), &[2, 3, 5]);
-        grad_check(&|_vb| Ok(Box::new(|x: &Tensor| crate::model::fused::geglu(&(x * 2.0)?))), &[2, 3, 8]);
+        grad_check(&|_vb| Ok(Box::new(|x: &Tensor| crate::kernels::softmax_last(&(x * 3.0)?))), &[2, 3, 5]);
+        grad_check(&|_vb| Ok(Box::new(|x: &Tensor| crate::kernels::geglu(&(x * 2.0)?))), &[2, 3, 8]);
     }
 
     #[test]
@@ -349,7 +349,7 @@ mod tests {
             &|vb| {
                 let wb = vb.get_with_hints((4, 5), "wb", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
                 let g = vb.get_with_hints((6, 4), "g", candle_nn::Init::Randn { mean: 0.0, stdev: 1.0 })?;
-                Ok(Box::new(move |x: &Tensor| crate::model::fused::voxel_skip(x, &wb, &g, 0.02)))
+                Ok(Box::new(move |x: &Tensor| crate::kernels::voxel_skip(x, &wb, &g, 0.02)))
             },
             &[6, 7, 4],
         );

@@ -2,7 +2,6 @@
 //! whose gradients are checked against finite differences.
 
 pub mod attn;
-pub mod fused;
 pub mod init;
 pub mod layers;
 pub mod perceiver;

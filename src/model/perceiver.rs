@@ -35,7 +35,7 @@ use candle_nn::VarBuilder;
 const LRELU: f64 = 0.02;
 
 fn lrelu(x: &Tensor) -> Result<Tensor> {
-    super::fused::leaky_relu(x, LRELU)
+    crate::kernels::leaky_relu(x, LRELU)
 }
 
 /// A pre-norm attention block with its feed-forward.
@@ -165,13 +165,13 @@ pub fn patchify(voxels: &Tensor, p: usize) -> Result<Tensor> {
     // read in place (a contiguous grid is every observed batch; anything else is copied first)
     let voxels = voxels.contiguous()?;
     let (storage, layout) = voxels.storage_and_layout();
-    let src: &[f32] = super::fused::slice(super::fused::cpu(&storage, "patchify")?, layout)?;
+    let src: &[f32] = crate::kernels::slice(crate::kernels::cpu(&storage, "patchify")?, layout)?;
     let n3 = n * n * n;
     if src.len() != b * f * n3 {
         candle_core::bail!("patchify: {} voxel values for [{b}, {f}, {n}, {n}, {n}]", src.len());
     }
     // every element written: the loop visits each voxel of each sample once and writes its f channels
-    let mut dst = super::fused::filled_by_kernel::<f32>(src.len());
+    let mut dst = crate::kernels::filled_by_kernel::<f32>(src.len());
     for bi in 0..b {
         let s = &src[bi * f * n3..(bi + 1) * f * n3];
         let d = &mut dst[bi * f * n3..(bi + 1) * f * n3];
@@ -460,7 +460,7 @@ impl PerceiverIO {
         let (_, sl, sd) = seq.dims3()?;
         // the positions as a bias over the flattened sequence: its gradient is one column sum
         let pos = (&self.pos + &self.pos_fixed)?.reshape(sl * sd)?;
-        let mut seq = super::fused::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
+        let mut seq = crate::kernels::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
         if level == 1 {
             let l =
                 self.level.as_ref().ok_or_else(|| candle_core::Error::Msg("a second pass without c2f.level".into()))?;
@@ -510,7 +510,7 @@ impl PerceiverIO {
             None => None,
         };
         if let Some((voxel, gate)) = &self.skip {
-            // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`fused::voxel_skip`)
+            // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`kernels::voxel_skip`)
             let wb = with_bias(voxel, "skip.voxel")?;
             let g = gate.forward(&u)?.reshape((b * t, c.voxel_skip))?;
             let mut x = patches.reshape((b * t, p * p * p, f))?;
@@ -519,7 +519,7 @@ impl PerceiverIO {
                 x = Tensor::cat(&[&x, h], 2)?;
             }
             // the voxels' own channels are data: the backward's dx covers the convolution's features
-            let s = super::fused::voxel_skip_dx_from(&x, &wb, &g, LRELU, CHANNELS)?;
+            let s = crate::kernels::voxel_skip_dx_from(&x, &wb, &g, LRELU, CHANNELS)?;
             let s = match c.trans_up {
                 1 => s.reshape((b, t, p * p * p))?,
                 // each voxel's term on its up^3 cells: (p, up) per axis merges into the token's p * up

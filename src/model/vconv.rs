@@ -16,7 +16,7 @@
 //! Samples run on separate threads, and each sums in a fixed order (the occupied voxels in C
 //! order, the offsets in C order), so the bits do not depend on the thread count.
 
-use super::fused::{cpu, slice, transpose, Real};
+use crate::kernels::{cpu, slice, transpose, Real};
 use crate::voxel::CHANNELS;
 use candle_core::{backend::BackendStorage, CpuStorage, CustomOp2, DType, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;

@@ -238,7 +238,7 @@ struct Consts {
 /// Read a contiguous f32 tensor's values in place.
 fn with_f32<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let (st, layout) = t.storage_and_layout();
-    let cpu = crate::model::fused::cpu(&st, "lamb")?;
+    let cpu = crate::kernels::cpu(&st, "lamb")?;
     let (a, b) = layout.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("lamb: a strided tensor".into()))?;
     f(&cpu.as_slice::<f32>()?[a..b])
 }
