@@ -1,7 +1,12 @@
 //! nbagent: never-ending behaviour cloning (the NBAgent paper) on a simulator of its own.
 //!
-//! Modules follow `DESIGN.md`: `config` (TOML settings), `sim` (rapier3d world, floating
-//! gripper, keyframe executor, cameras), `cli` (the thin clap layer used by the binary).
+//! Layers, top to bottom (`tests/layers.rs` checks that imports only point down): `cli` (the
+//! subcommands), `experiment` (a run's stage loop), `train` (one step, LAMB, batches,
+//! checkpoints) and `eval` (closed-loop rollouts, metrics, statistics, reports, figures),
+//! `strategy` (one file per continual method) and `provenance`, `model` (PerceiverIO, SEP, the
+//! policy), `kernels` (fused CPU ops with their backward), `data`, `voxel` and `viz`, `sim` (the
+//! rapier3d world, gripper, executor, cameras, the two suites), and the leaves `config`, `lang`
+//! and `util`. The user's guide is README.md; design notes and measurements are under `docs/`.
 
 pub mod cli;
 pub mod config;

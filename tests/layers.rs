@@ -1,7 +1,7 @@
 //! The shape of `src/`, read as a newcomer reads it: the top-level modules form layers, each
 //! `crate::<module>` a file names (outside its tests) points down or sideways to a module of a
-//! lower or equal layer, never up, and there is no import cycle between folders. Files stay under
-//! 800 lines; the few that are over it today may only shrink (their ceilings are listed).
+//! lower or equal layer, never up, and there is no import cycle between folders. Files stay at or
+//! under 800 lines.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::Path;
@@ -25,9 +25,6 @@ const LAYERS: &[(&str, u32)] = &[
     ("util", 1),
 ];
 
-/// Files over 800 lines today, with the most lines they may have (to be split, see the
-/// structure issue); every other file must stay at or under 800.
-const OVER: &[(&str, usize)] = &[("model/perceiver.rs", 1343)];
 const MAX_LINES: usize = 800;
 
 fn sources(dir: &Path, out: &mut Vec<std::path::PathBuf>) {
@@ -53,8 +50,9 @@ fn graph() -> (BTreeMap<String, BTreeSet<String>>, Vec<(String, usize)>) {
         let top = rel.split('/').next().unwrap().trim_end_matches(".rs").to_string();
         let text = std::fs::read_to_string(&f).unwrap();
         lengths.push((rel.clone(), text.lines().count()));
-        // the file's own code: its unit tests may reach anywhere
-        let code = text.split("#[cfg(test)]").next().unwrap();
+        // the file's own code: unit tests (after `#[cfg(test)]`, or a whole `*_tests.rs` file)
+        // may reach anywhere
+        let code = if rel.ends_with("_tests.rs") { "" } else { text.split("#[cfg(test)]").next().unwrap() };
         let mut rest = code;
         while let Some(i) = rest.find("crate::") {
             rest = &rest[i + "crate::".len()..];
@@ -106,13 +104,10 @@ fn modules_point_down_and_never_in_a_cycle() {
 #[test]
 fn files_stay_short() {
     let (_, lengths) = graph();
-    let over: BTreeMap<&str, usize> = OVER.iter().copied().collect();
-    let mut wrong = Vec::new();
-    for (f, n) in &lengths {
-        let max = over.get(f.as_str()).copied().unwrap_or(MAX_LINES);
-        if *n > max {
-            wrong.push(format!("src/{f}: {n} lines, at most {max}"));
-        }
-    }
+    let wrong: Vec<String> = lengths
+        .iter()
+        .filter(|(_, n)| *n > MAX_LINES)
+        .map(|(f, n)| format!("src/{f}: {n} lines, at most {MAX_LINES}"))
+        .collect();
     assert!(wrong.is_empty(), "{}", wrong.join("\n"));
 }

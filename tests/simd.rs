@@ -26,7 +26,7 @@ fn compute() -> (Vec<f64>, Vec<(String, Vec<f32>)>) {
         .zip(grads)
         .filter_map(|(p, g)| g.map(|g| (p.0.clone(), g.flatten_all().unwrap().to_vec1::<f32>().unwrap())))
         .collect();
-    (parts.to_vec(), g)
+    (vec![parts.trans, parts.rot, parts.grip, parts.coll, parts.extra], g)
 }
 
 /// The child: computes at the level its environment caps, writes the result as JSON.

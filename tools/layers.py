@@ -13,7 +13,7 @@ for root, _, fs in os.walk("src"):
         p = os.path.join(root, f)
         rel = os.path.relpath(p, "src")
         top = rel.split("/")[0].removesuffix(".rs")
-        body = open(p).read().split("#[cfg(test)]")[0]
+        body = "" if f.endswith("_tests.rs") else open(p).read().split("#[cfg(test)]")[0]
         for m in re.finditer(r"crate::([a-z_]+)", body):
             if m.group(1) != top:
                 edges[top].add(m.group(1))

@@ -358,53 +358,56 @@ pub fn report_figures(runs: &[Results], out: &Path) -> Result<Vec<std::path::Pat
     Ok(written)
 }
 
-/// The comparison over runs, as `nbagent report` prints it: per method and setting the mean
-/// and 95% t-interval over seeds of Base / Novel / All / Avg / For (the paper's metrics) and of
-/// FWT / NBT / AUC / BWT, the paired difference against `against` (e.g. "er") where given, which
-/// commit, CPU and SIMD level computed the runs, the compute table and the per-skill means.
-/// Unfinished runs are listed and left out of the means. Returns the markdown and a CSV of one
-/// row per run.
-pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
-    let (done, unfinished): (Vec<&Results>, Vec<&Results>) = runs.iter().partition(|r| r.finished());
-    let mut settings: Vec<String> = done.iter().map(|r| setting_label(r)).collect();
-    settings.sort();
-    settings.dedup();
-    let mut methods: Vec<String> = done.iter().map(|r| r.method.clone()).collect();
-    methods.sort_by_key(|m| method_rank(m));
-    methods.dedup();
-    let mut gs: Vec<Group> = Vec::new();
-    for s in &settings {
-        for m in &methods {
-            let mut rs: Vec<&Results> =
-                done.iter().copied().filter(|r| &setting_label(r) == s && &r.method == m).collect();
-            rs.sort_by_key(|r| r.seed);
-            if !rs.is_empty() {
-                gs.push(Group { setting: s.clone(), method: m.clone(), runs: rs });
+/// The finished runs grouped by setting (and task order) and method, in the tables' order.
+struct Groups<'a> {
+    settings: Vec<String>,
+    methods: Vec<String>,
+    groups: Vec<Group<'a>>,
+}
+
+impl<'a> Groups<'a> {
+    fn of(done: &[&'a Results]) -> Groups<'a> {
+        let mut settings: Vec<String> = done.iter().map(|r| setting_label(r)).collect();
+        settings.sort();
+        settings.dedup();
+        let mut methods: Vec<String> = done.iter().map(|r| r.method.clone()).collect();
+        methods.sort_by_key(|m| method_rank(m));
+        methods.dedup();
+        let mut groups = Vec::new();
+        for s in &settings {
+            for m in &methods {
+                let mut rs: Vec<&Results> =
+                    done.iter().copied().filter(|r| &setting_label(r) == s && &r.method == m).collect();
+                rs.sort_by_key(|r| r.seed);
+                if !rs.is_empty() {
+                    groups.push(Group { setting: s.clone(), method: m.clone(), runs: rs });
+                }
             }
         }
+        Groups { settings, methods, groups }
     }
-    let find = |s: &str, m: &str| gs.iter().find(|g| g.setting == s && g.method == m);
-    let cell = |e: Option<Estimate>| e.map(|e| e.show()).unwrap_or_else(|| "-".into());
-    let mut md = String::from(
-        "Mean ± half-width of the 95% interval over seeds (Student's t with n-1 degrees of freedom; \
-         one seed: the mean alone); n = seeds.\n\n",
-    );
-    let table = |md: &mut String, range: std::ops::Range<usize>| {
-        let names: Vec<&str> = range.clone().map(|k| metric_values(done[0])[k].0).collect();
+
+    fn find(&self, s: &str, m: &str) -> Option<&Group<'a>> {
+        self.groups.iter().find(|g| g.setting == s && g.method == m)
+    }
+
+    /// A table of metrics `range` (indices into [`metric_values`]): a row per method, per setting
+    /// a column per metric and one for the number of seeds.
+    fn table(&self, md: &mut String, range: std::ops::Range<usize>, names: &[&str]) {
         md.push_str("| method |");
-        for s in &settings {
+        for s in &self.settings {
             for (j, nm) in names.iter().enumerate() {
                 md.push_str(&if j == 0 { format!(" {s} {nm} |") } else { format!(" {nm} |") });
             }
             md.push_str(" n |");
         }
         md.push_str("\n|---|");
-        md.push_str(&"---|".repeat((names.len() + 1) * settings.len()));
+        md.push_str(&"---|".repeat((names.len() + 1) * self.settings.len()));
         md.push('\n');
-        for m in &methods {
+        for m in &self.methods {
             md.push_str(&format!("| {m} |"));
-            for s in &settings {
-                match find(s, m) {
+            for s in &self.settings {
+                match self.find(s, m) {
                     Some(g) => {
                         for k in range.clone() {
                             md.push_str(&format!(" {} |", cell(g.estimate(k))));
@@ -416,28 +419,20 @@ pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
             }
             md.push('\n');
         }
-    };
-    if done.is_empty() {
-        md.push_str("No finished run.\n");
-    } else {
-        table(&mut md, PAPER_METRICS);
-        md.push_str(
-            "\nTransfer (LIBERO's FWT, NBT, AUC and GEM's BWT over the same matrices; per skill, \
-             see `eval::metrics::Transfer`):\n\n",
-        );
-        table(&mut md, TRANSFER_METRICS);
     }
-    if let Some(base) = against {
+
+    /// Each method's per-seed difference against `base` on the paper's five metrics.
+    fn paired(&self, md: &mut String, base: &str) {
         md.push_str(&format!(
             "\nPaired difference against {base} (method minus {base}, per seed; the test episodes are the \
              same scenes for every method and seed): mean [95% interval]; * where the interval excludes 0.\n\n\
              | method | setting | Base | Novel | All | Avg | For | pairs |\n|---|---|---|---|---|---|---|---|\n"
         ));
         let mut any = false;
-        for s in &settings {
-            let Some(b) = find(s, base) else { continue };
-            for m in methods.iter().filter(|m| *m != base) {
-                let Some(g) = find(s, m) else { continue };
+        for s in &self.settings {
+            let Some(b) = self.find(s, base) else { continue };
+            for m in self.methods.iter().filter(|m| *m != base) {
+                let Some(g) = self.find(s, m) else { continue };
                 any = true;
                 md.push_str(&format!("| {m} | {s} |"));
                 let mut pairs = 0;
@@ -458,53 +453,68 @@ pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
             md.push_str(&format!("(no finished run of {base} to pair with)\n"));
         }
     }
-    if !unfinished.is_empty() {
-        md.push_str(
-            "\nUnfinished runs (left out of the tables; their metrics are those of their last finished stage):\n\n",
-        );
-        for r in &unfinished {
-            md.push_str(&format!(
-                "- {} / {} seed {}: {} of {} stages, All {:.1}\n",
-                setting_label(r),
-                r.method,
-                r.seed,
-                r.matrix.rows.len(),
-                r.stages_total,
-                r.metrics.all
-            ));
-        }
-    }
-    md.push_str(&provenance_note(runs));
-    let done_owned: Vec<Results> = done.iter().map(|r| (*r).clone()).collect();
-    md.push_str(&compute_table(&done_owned));
-    md.push_str("\nPer skill, after the last stage (success %, mean over seeds):\n\n");
-    for s in &settings {
-        let rs: Vec<&Group> = gs.iter().filter(|g| &g.setting == s).collect();
-        let Some(first) = rs.first().map(|g| g.runs[0]) else { continue };
-        md.push_str(&format!("{s}:\n\n| method | n |"));
-        for sk in &first.matrix.skills {
-            md.push_str(&format!(" {sk} |"));
-        }
-        md.push_str("\n|---|---|");
-        md.push_str(&"---|".repeat(first.matrix.skills.len()));
-        md.push('\n');
-        for g in rs {
-            md.push_str(&format!("| {} | {} |", g.method, g.runs.len()));
-            for (i, sk) in first.matrix.skills.iter().enumerate() {
-                let v: Vec<f64> = g
-                    .runs
-                    .iter()
-                    .filter_map(|r| {
-                        let j = r.matrix.skills.iter().position(|x| x == sk).unwrap_or(i);
-                        r.matrix.rows.last().and_then(|row| row.get(j).copied())
-                    })
-                    .collect();
-                md.push_str(&format!(" {} |", cell(Estimate::of(&v).map(|e| Estimate { half: None, ..e }))));
+
+    /// Per setting, each method's success on every skill after the last stage (mean over seeds).
+    fn per_skill(&self, md: &mut String) {
+        md.push_str("\nPer skill, after the last stage (success %, mean over seeds):\n\n");
+        for s in &self.settings {
+            let rs: Vec<&Group> = self.groups.iter().filter(|g| &g.setting == s).collect();
+            let Some(first) = rs.first().map(|g| g.runs[0]) else { continue };
+            md.push_str(&format!("{s}:\n\n| method | n |"));
+            for sk in &first.matrix.skills {
+                md.push_str(&format!(" {sk} |"));
+            }
+            md.push_str("\n|---|---|");
+            md.push_str(&"---|".repeat(first.matrix.skills.len()));
+            md.push('\n');
+            for g in rs {
+                md.push_str(&format!("| {} | {} |", g.method, g.runs.len()));
+                for (i, sk) in first.matrix.skills.iter().enumerate() {
+                    let v: Vec<f64> = g
+                        .runs
+                        .iter()
+                        .filter_map(|r| {
+                            let j = r.matrix.skills.iter().position(|x| x == sk).unwrap_or(i);
+                            r.matrix.rows.last().and_then(|row| row.get(j).copied())
+                        })
+                        .collect();
+                    md.push_str(&format!(" {} |", cell(Estimate::of(&v).map(|e| Estimate { half: None, ..e }))));
+                }
+                md.push('\n');
             }
             md.push('\n');
         }
-        md.push('\n');
     }
+}
+
+fn cell(e: Option<Estimate>) -> String {
+    e.map(|e| e.show()).unwrap_or_else(|| "-".into())
+}
+
+/// The unfinished runs, listed with the stages they have.
+fn unfinished_list(unfinished: &[&Results]) -> String {
+    if unfinished.is_empty() {
+        return String::new();
+    }
+    let mut md = String::from(
+        "\nUnfinished runs (left out of the tables; their metrics are those of their last finished stage):\n\n",
+    );
+    for r in unfinished {
+        md.push_str(&format!(
+            "- {} / {} seed {}: {} of {} stages, All {:.1}\n",
+            setting_label(r),
+            r.method,
+            r.seed,
+            r.matrix.rows.len(),
+            r.stages_total,
+            r.metrics.all
+        ));
+    }
+    md
+}
+
+/// One CSV row per run: every metric, finished or not, and who computed it.
+fn runs_csv(runs: &[Results]) -> String {
     let mut csv = String::from(
         "method,setting,order,seed,finished,base,novel,all,avg,for,fwt,nbt,auc,bwt,commit,cpu,simd,threads\n",
     );
@@ -525,7 +535,42 @@ pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
             p.map(|p| format!("{},{}", p.simd, p.threads)).unwrap_or_else(|| ",".into()),
         ));
     }
-    (md, csv)
+    csv
+}
+
+/// The comparison over runs, as `nbagent report` prints it: per method and setting the mean
+/// and 95% t-interval over seeds of Base / Novel / All / Avg / For (the paper's metrics) and of
+/// FWT / NBT / AUC / BWT, the paired difference against `against` (e.g. "er") where given, which
+/// commit, CPU and SIMD level computed the runs, the compute table and the per-skill means.
+/// Unfinished runs are listed and left out of the means. Returns the markdown and a CSV of one
+/// row per run.
+pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
+    let (done, unfinished): (Vec<&Results>, Vec<&Results>) = runs.iter().partition(|r| r.finished());
+    let gs = Groups::of(&done);
+    let mut md = String::from(
+        "Mean ± half-width of the 95% interval over seeds (Student's t with n-1 degrees of freedom; \
+         one seed: the mean alone); n = seeds.\n\n",
+    );
+    if done.is_empty() {
+        md.push_str("No finished run.\n");
+    } else {
+        let names = |range: std::ops::Range<usize>| range.map(|k| metric_values(done[0])[k].0).collect::<Vec<_>>();
+        gs.table(&mut md, PAPER_METRICS, &names(PAPER_METRICS));
+        md.push_str(
+            "\nTransfer (LIBERO's FWT, NBT, AUC and GEM's BWT over the same matrices; per skill, \
+             see `eval::metrics::Transfer`):\n\n",
+        );
+        gs.table(&mut md, TRANSFER_METRICS, &names(TRANSFER_METRICS));
+    }
+    if let Some(base) = against {
+        gs.paired(&mut md, base);
+    }
+    md.push_str(&unfinished_list(&unfinished));
+    md.push_str(&provenance_note(runs));
+    let done_owned: Vec<Results> = done.iter().map(|r| (*r).clone()).collect();
+    md.push_str(&compute_table(&done_owned));
+    gs.per_skill(&mut md);
+    (md, runs_csv(runs))
 }
 
 /// Which commit, CPU, SIMD level and thread count computed the runs: one line when all agree,

@@ -8,7 +8,9 @@ use crate::model::policy::Policy;
 use crate::train::checkpoint;
 use crate::train::data::{load_skill, SkillData};
 use crate::train::lamb::Lamb;
-use crate::train::step::{batch_grads, lr_at, open_slots, route_batch, train_new_slots, LogLine, StageSummary};
+use crate::train::step::{
+    batch_grads, lr_at, open_slots, route_batch, train_new_slots, LogLine, LossTerms, StageSummary,
+};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -211,7 +213,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
         )?;
         let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
         let grad_norm = opt.step_with(&grads, lr, t.clip_norm)?;
-        let loss = p.iter().sum::<f64>();
+        let loss = p.total();
         if !loss.is_finite() {
             bail!("stage {} iteration {it}: the loss is {loss}", m + 1);
         }
@@ -220,7 +222,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
         window_iters += 1;
         if run.state.iteration % t.log_every == 0 || run.state.iteration == st.iterations {
             let it_s = window_iters as f64 / window.elapsed().as_secs_f64().max(1e-9);
-            let [trans, rot, grip, coll, extra] = p;
+            let LossTerms { trans, rot, grip, coll, extra } = p;
             let line = LogLine {
                 stage: m,
                 iter: run.state.iteration,

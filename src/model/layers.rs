@@ -6,7 +6,7 @@
 //! finite-difference test in f64 covers every layer.
 
 use super::sep::{AttnLora, Codes, Lora};
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 /// A linear layer (`weight [out, in]`, optional `bias [out]`, candle's initialisation and names):
@@ -77,17 +77,6 @@ impl LayerNorm {
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         crate::kernels::layer_norm(x, &self.weight, &self.bias, self.eps)
-    }
-}
-
-impl LayerNorm {
-    /// The same norm from candle's basic ops (the reference the fused kernel is tested against).
-    pub fn forward_composed(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let centred = x.broadcast_sub(&mean)?;
-        let var = centred.sqr()?.mean_keepdim(D::Minus1)?;
-        let norm = centred.broadcast_div(&(var + self.eps)?.sqrt()?)?;
-        norm.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
     }
 }
 

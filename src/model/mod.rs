@@ -1,9 +1,12 @@
-//! candle modules of the policy (PerceiverIO with SEP, Q heads, NeRF head), built from layers
-//! whose gradients are checked against finite differences.
+//! candle modules of the policy (PerceiverIO with SEP and its Q heads; the NeRF head of SSR is
+//! not built yet), built from layers whose gradients are checked against finite differences.
 
 pub mod attn;
+pub mod grid;
+pub mod groups;
 pub mod init;
 pub mod layers;
+pub mod loss;
 pub mod perceiver;
 pub mod policy;
 pub mod sep;

@@ -3,7 +3,7 @@
 //! refused naming the first variable that differs.
 
 use super::init::seeded_builder;
-use super::perceiver::{Group, PerceiverIO};
+use super::perceiver::PerceiverIO;
 use super::sep::SkillBank;
 use crate::config::ModelConfig;
 use candle_core::{DType, Device, Tensor};
@@ -38,33 +38,8 @@ impl Policy {
         v
     }
 
-    /// Scalars per parameter group (slots reported one by one).
-    pub fn group_sizes(&self) -> BTreeMap<String, usize> {
-        let mut out = BTreeMap::new();
-        for (name, v) in self.vars() {
-            let key = match Group::of(&name) {
-                Group::Trunk => "trunk".to_string(),
-                Group::Io => "io".to_string(),
-                Group::Slot(h) => format!("slot{h:02}"),
-            };
-            *out.entry(key).or_insert(0) += v.as_tensor().elem_count();
-        }
-        out
-    }
-
     pub fn total_params(&self) -> usize {
         self.vars().iter().map(|(_, v)| v.as_tensor().elem_count()).sum()
-    }
-
-    /// A frozen copy (the teacher of the next stage): same config, detached copies of every weight.
-    pub fn snapshot(&self) -> candle_core::Result<Policy> {
-        let copy = Policy::new(&self.cfg, self.bank.is_some(), 0)?;
-        let src = self.map.data().lock().unwrap();
-        for (name, var) in copy.map.data().lock().unwrap().iter() {
-            var.set(&src[name].as_tensor().copy()?.detach())?;
-        }
-        drop(src);
-        Ok(Policy { bank: self.bank.clone(), ..copy })
     }
 
     /// Every weight as a safetensors map (names sorted by the writer).
@@ -109,7 +84,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn seeded_policies_are_identical_and_snapshots_are_detached() {
+    fn seeded_policies_are_identical() {
         let cfg = ModelConfig::tiny();
         let a = Policy::new(&cfg, true, 7).unwrap();
         let b = Policy::new(&cfg, true, 7).unwrap();
@@ -119,12 +94,6 @@ mod tests {
             let y: Vec<f32> = v2.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
             assert_eq!(x, y, "{n1}");
         }
-        let snap = a.snapshot().unwrap();
-        let before: Vec<f32> = snap.tensors()["trans.weight"].flatten_all().unwrap().to_vec1().unwrap();
-        let w = &a.vars().into_iter().find(|(n, _)| n == "trans.weight").unwrap().1;
-        w.set(&w.as_tensor().affine(2.0, 1.0).unwrap()).unwrap();
-        let after: Vec<f32> = snap.tensors()["trans.weight"].flatten_all().unwrap().to_vec1().unwrap();
-        assert_eq!(before, after, "the snapshot followed the live weights");
     }
 
     #[test]

@@ -61,13 +61,6 @@ impl Camera {
         self.pose.transform_point(p)
     }
 
-    /// Pixel coordinates (continuous) and depth of a world point.
-    pub fn project(&self, p: Vector) -> (f32, f32, f32) {
-        let c = self.pose.inverse_transform_point(p);
-        let k = &self.intrinsics;
-        (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy, c.z)
-    }
-
     /// Per-pixel world points (row-major, `width * height`); NaN where nothing was hit.
     pub fn world_points(&self, frame: &Frame) -> Vec<[f32; 3]> {
         let mut out = Vec::with_capacity(frame.depth.len());

@@ -332,24 +332,3 @@ pub fn actuate(world: &mut World, open: bool, observe: &mut dyn FnMut(&mut World
         settle(world, world.cfg.gripper.settle_steps, observe)
     }
 }
-
-/// Names of the parts the gripper (with what it holds) would intersect at `pose`, ignoring
-/// what it touches where it is now. The planner's own test, exposed for experts and tests.
-pub fn collisions_at(world: &World, pose: &Pose) -> Vec<String> {
-    let from = world.gripper.pose(world);
-    let checker = PathChecker::new(world, &from);
-    checker
-        .hits_at(pose)
-        .into_iter()
-        .filter(|h| !checker.start_contacts.contains(h))
-        .map(|h| {
-            world
-                .physics
-                .colliders
-                .get(h)
-                .and_then(|c| world.part(c.user_data as u16))
-                .map(|p| p.name.clone())
-                .unwrap_or_default()
-        })
-        .collect()
-}

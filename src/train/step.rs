@@ -44,11 +44,43 @@ pub struct LogLine {
     pub it_s: f64,
 }
 
+/// The batch's mean loss by term: PerAct's four Q-function cross-entropies and the strategy's
+/// extra term (SRD for NBAgent, LwF's distillation; already weighted).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct LossTerms {
+    pub trans: f64,
+    pub rot: f64,
+    pub grip: f64,
+    pub coll: f64,
+    pub extra: f64,
+}
+
+impl LossTerms {
+    fn as_array(&self) -> [f64; 5] {
+        [self.trans, self.rot, self.grip, self.coll, self.extra]
+    }
+
+    /// The loss the optimiser minimised: the terms summed in their order.
+    pub fn total(&self) -> f64 {
+        self.as_array().iter().sum()
+    }
+
+    fn add(&mut self, o: &LossTerms) {
+        self.trans += o.trans;
+        self.rot += o.rot;
+        self.grip += o.grip;
+        self.coll += o.coll;
+        self.extra += o.extra;
+    }
+}
+
+/// Gradients in `opt.params` order (`None` for a frozen variable) and the loss terms.
+pub type BatchGrads = (Vec<Option<candle_core::Tensor>>, LossTerms);
+
 /// Forward and backward of one batch split over `workers` threads (data parallel, each on
 /// single-threaded candle ops). Each part's loss is weighted by its share of the batch, so the
 /// summed gradients are those of the whole batch's mean loss. Parts are summed in a fixed order:
-/// the same thread count gives the same bits. Returns the gradients in `opt.params` order and the
-/// batch's four loss terms.
+/// the same thread count gives the same bits.
 pub fn batch_grads(
     policy: &Policy,
     opt: &Lamb,
@@ -57,89 +89,32 @@ pub fn batch_grads(
     workers: usize,
     strategy: &dyn Strategy,
     teacher: Option<&Policy>,
-) -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
-    let cfg = &policy.cfg;
+) -> Result<BatchGrads> {
     let b = samples.len();
     let memory_in_batch = samples.iter().filter(|s| s.memory).count();
     let w = workers.clamp(1, b.max(1));
-    let dev = Device::Cpu;
     // contiguous chunks, sizes differing by at most one
-    let mut chunks: Vec<(Vec<super::data::Sample>, Option<Vec<usize>>)> = Vec::with_capacity(w);
+    let mut chunks: Vec<Part> = Vec::with_capacity(w);
     let mut it = samples.into_iter();
     let mut start = 0;
     for k in 0..w {
         let n = b / w + usize::from(k < b % w);
-        let part: Vec<_> = it.by_ref().take(n).collect();
-        chunks.push((part, codes.map(|c| c[start..start + n].to_vec())));
+        let samples: Vec<_> = it.by_ref().take(n).collect();
+        chunks.push(Part { samples, codes: codes.map(|c| c[start..start + n].to_vec()) });
         start += n;
     }
-    // the stage's frozen parameters get no gradient (nor does anything that only they need)
-    let frozen = opt.frozen_ids();
-    let work = |(part, code): (Vec<super::data::Sample>, Option<Vec<usize>>)| -> Result<(Vec<Option<candle_core::Tensor>>, [f64; 5])> {
-        let share = part.len() as f64 / b as f64;
-        let memory: Vec<bool> = part.iter().map(|s| s.memory).collect();
-        let batch = to_batch(part, cfg.grid, cfg.action_grid(), cfg.lang_len, &dev)?;
-        let codes = code.map(|c| Codes::new(&c, &dev)).transpose()?;
-        // one pass, or coarse-to-fine's two with their losses summed (the same four terms)
-        let mut passes = vec![(&batch.voxels, &batch.targets)];
-        if let Some((v, t)) = &batch.fine {
-            passes.push((v, t));
-        }
-        let mut loss: Option<candle_core::Tensor> = None;
-        let mut part_v = [0f64; 4];
-        let mut extra_v = 0.0;
-        for (level, (voxels, targets)) in passes.into_iter().enumerate() {
-            let at = Some(&targets.voxel);
-            let out = policy.model.forward_level(voxels, &batch.proprio, &batch.lang, codes.as_ref(), at, level)?;
-            let parts = q_loss_parts_soft(&out, targets, cfg.trans_sigma)?;
-            let mut l = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
-            for (v, t) in part_v.iter_mut().zip(&parts) {
-                *v += t.to_scalar::<f32>()? as f64 * share;
-            }
-            // the teacher only where the strategy's loss will read it
-            let t_out = match teacher {
-                Some(t) if strategy.distils(&memory) => Some(t.model.forward_level(
-                    voxels,
-                    &batch.proprio,
-                    &batch.lang,
-                    codes.as_ref(),
-                    at,
-                    level,
-                )?),
-                _ => None,
-            };
-            let extra = strategy.extra_loss(&LossInput {
-                student: &out,
-                teacher: t_out.as_ref(),
-                memory: &memory,
-                memory_in_batch,
-                batch: b,
-            })?;
-            if let Some(e) = extra {
-                extra_v += e.to_scalar::<f32>()? as f64;
-                l = (l + e)?;
-            }
-            loss = Some(match loss {
-                None => l,
-                Some(acc) => (acc + l)?,
-            });
-        }
-        let loss = loss.expect("at least one pass");
-        let grads = opt.collect(&loss.backward_with_frozen(frozen)?);
-        let p = [part_v[0], part_v[1], part_v[2], part_v[3], extra_v];
-        Ok((grads, p))
-    };
-    let results: Vec<Result<_>> = if w == 1 {
-        chunks.into_iter().map(work).collect()
+    let ctx = PartCtx { policy, opt, strategy, teacher, batch: b, memory_in_batch };
+    let results: Vec<Result<BatchGrads>> = if w == 1 {
+        chunks.into_iter().map(|c| part_grads(&ctx, c)).collect()
     } else {
         std::thread::scope(|s| {
-            let hs: Vec<_> = chunks.into_iter().map(|c| s.spawn(|| work(c))).collect();
+            let hs: Vec<_> = chunks.into_iter().map(|c| s.spawn(|| part_grads(&ctx, c))).collect();
             hs.into_iter()
                 .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a training worker panicked"))))
                 .collect()
         })
     };
-    let mut total: Option<(Vec<Option<candle_core::Tensor>>, [f64; 5])> = None;
+    let mut total: Option<BatchGrads> = None;
     for r in results {
         let (g, p) = r?;
         total = Some(match total {
@@ -151,14 +126,82 @@ pub fn batch_grads(
                         (a, x) => a.or(x),
                     };
                 }
-                for (a, x) in ap.iter_mut().zip(p) {
-                    *a += x;
-                }
+                ap.add(&p);
                 (acc, ap)
             }
         });
     }
     total.ok_or_else(|| anyhow::anyhow!("an empty batch"))
+}
+
+/// One worker's share of a batch.
+struct Part {
+    samples: Vec<super::data::Sample>,
+    codes: Option<Vec<usize>>,
+}
+
+/// What every worker reads.
+struct PartCtx<'a> {
+    policy: &'a Policy,
+    opt: &'a Lamb,
+    strategy: &'a dyn Strategy,
+    teacher: Option<&'a Policy>,
+    /// The whole batch's size and how many of its samples come from the replay memory.
+    batch: usize,
+    memory_in_batch: usize,
+}
+
+/// Forward and backward of one part: its loss weighted by its share of the batch (one pass, or
+/// coarse-to-fine's two with their losses summed), the strategy's extra term added, and the
+/// gradients of every variable the stage trains (frozen ones, and whatever only they need, get
+/// none).
+fn part_grads(ctx: &PartCtx, part: Part) -> Result<BatchGrads> {
+    let cfg = &ctx.policy.cfg;
+    let dev = Device::Cpu;
+    let share = part.samples.len() as f64 / ctx.batch as f64;
+    let memory: Vec<bool> = part.samples.iter().map(|s| s.memory).collect();
+    let batch = to_batch(part.samples, cfg.grid, cfg.action_grid(), cfg.lang_len, &dev)?;
+    let codes = part.codes.map(|c| Codes::new(&c, &dev)).transpose()?;
+    let mut passes = vec![(&batch.voxels, &batch.targets)];
+    if let Some((v, t)) = &batch.fine {
+        passes.push((v, t));
+    }
+    let mut loss: Option<candle_core::Tensor> = None;
+    let mut terms = LossTerms::default();
+    for (level, (voxels, targets)) in passes.into_iter().enumerate() {
+        let at = Some(&targets.voxel);
+        let forward =
+            |p: &Policy| p.model.forward_level(voxels, &batch.proprio, &batch.lang, codes.as_ref(), at, level);
+        let out = forward(ctx.policy)?;
+        let parts = q_loss_parts_soft(&out, targets, cfg.trans_sigma)?;
+        let mut l = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
+        for (v, t) in [&mut terms.trans, &mut terms.rot, &mut terms.grip, &mut terms.coll].into_iter().zip(&parts) {
+            *v += t.to_scalar::<f32>()? as f64 * share;
+        }
+        // the teacher only where the strategy's loss will read it
+        let t_out = match ctx.teacher {
+            Some(t) if ctx.strategy.distils(&memory) => Some(forward(t)?),
+            _ => None,
+        };
+        let extra = ctx.strategy.extra_loss(&LossInput {
+            student: &out,
+            teacher: t_out.as_ref(),
+            memory: &memory,
+            memory_in_batch: ctx.memory_in_batch,
+            batch: ctx.batch,
+        })?;
+        if let Some(e) = extra {
+            terms.extra += e.to_scalar::<f32>()? as f64;
+            l = (l + e)?;
+        }
+        loss = Some(match loss {
+            None => l,
+            Some(acc) => (acc + l)?,
+        });
+    }
+    let loss = loss.expect("at least one pass");
+    let grads = ctx.opt.collect(&loss.backward_with_frozen(ctx.opt.frozen_ids())?);
+    Ok((grads, terms))
 }
 
 /// Learning rate at iteration `it` of a stage of `total`.
