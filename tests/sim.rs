@@ -358,7 +358,7 @@ fn same_seed_gives_bit_identical_states_and_images() {
 /// Every Kitchen expert, quantised as a 32^3 voxel policy would act (voxel-centre targets at a
 /// random grid alignment, 5-degree rotation bins), still succeeds on at least 10 of 12 test seeds:
 /// the tasks leave more clearance than half a voxel (1.6 cm) wherever a target meets geometry.
-/// (Measured over 40 seeds with `examples/quantised_experts.rs`: 85-100% per Kitchen skill.)
+/// (Measured over 40 seeds with `diagnostics/quantised_experts.rs`: 85-100% per Kitchen skill.)
 #[test]
 fn kitchen_experts_survive_32_cubed_quantisation() {
     use nbagent::sim::tasks::{suite, Suite};

@@ -244,6 +244,40 @@ struct IndexEntry {
     instruction: String,
 }
 
+/// Per skill: expert success, keyframes against the paper's, bytes per episode.
+fn print_summary(specs: &[&'static SkillSpec], entries: &[IndexEntry]) {
+    println!("| skill | expert success | keyframes by PerAct's rule (paper's Avg. Kf) | bytes per episode |");
+    println!("|---|---|---|---|");
+    for s in specs {
+        let mine: Vec<_> = entries.iter().filter(|e| e.skill == s.name).collect();
+        let n = mine.len().max(1) as f32;
+        let ok = mine.iter().filter(|e| e.success).count();
+        let kf = mine.iter().map(|e| e.keyframes).sum::<usize>() as f32 / n;
+        let bytes = mine.iter().map(|e| e.bytes).sum::<u64>() as f32 / n;
+        println!("| {} | {ok}/{} | {kf:.1} ({:.1}) | {:.0} |", s.name, mine.len(), s.paper_keyframes, bytes);
+    }
+}
+
+/// The split's index with this call's entries: the entries of the skills it did not record are
+/// kept.
+fn merged_index(
+    index: &std::path::Path,
+    specs: &[&'static SkillSpec],
+    entries: &[IndexEntry],
+) -> anyhow::Result<Vec<serde_json::Value>> {
+    let mut all: Vec<serde_json::Value> = std::fs::read(index)
+        .ok()
+        .and_then(|b| serde_json::from_slice::<Vec<serde_json::Value>>(&b).ok())
+        .unwrap_or_default()
+        .into_iter()
+        .filter(|e| !specs.iter().any(|s| e.get("skill").and_then(|v| v.as_str()) == Some(s.name)))
+        .collect();
+    for e in entries {
+        all.push(serde_json::to_value(e)?);
+    }
+    Ok(all)
+}
+
 fn record(
     a: &DemosArgs,
     cfg: &SimConfig,
@@ -310,29 +344,10 @@ fn record(
         );
         entries.push(e);
     }
-    println!("| skill | expert success | keyframes by PerAct's rule (paper's Avg. Kf) | bytes per episode |");
-    println!("|---|---|---|---|");
-    for s in specs {
-        let mine: Vec<_> = entries.iter().filter(|e| e.skill == s.name).collect();
-        let n = mine.len().max(1) as f32;
-        let ok = mine.iter().filter(|e| e.success).count();
-        let kf = mine.iter().map(|e| e.keyframes).sum::<usize>() as f32 / n;
-        let bytes = mine.iter().map(|e| e.bytes).sum::<u64>() as f32 / n;
-        println!("| {} | {ok}/{} | {kf:.1} ({:.1}) | {:.0} |", s.name, mine.len(), s.paper_keyframes, bytes);
-    }
+    print_summary(specs, &entries);
     let total: u64 = entries.iter().map(|e| e.bytes).sum();
     let index = a.out.join(suite).join(format!("index_{}.json", a.split));
-    // the index keeps the entries of the skills this call did not record
-    let mut all: Vec<serde_json::Value> = std::fs::read(&index)
-        .ok()
-        .and_then(|b| serde_json::from_slice::<Vec<serde_json::Value>>(&b).ok())
-        .unwrap_or_default()
-        .into_iter()
-        .filter(|e| !specs.iter().any(|s| e.get("skill").and_then(|v| v.as_str()) == Some(s.name)))
-        .collect();
-    for e in &entries {
-        all.push(serde_json::to_value(e)?);
-    }
+    let all = merged_index(&index, specs, &entries)?;
     crate::util::write_atomic(&index, serde_json::to_string_pretty(&all)?.as_bytes())
         .with_context(|| format!("cannot write {}", index.display()))?;
     println!(

@@ -203,105 +203,12 @@ impl Episode {
     }
 
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Episode, DataError> {
-        let corrupt = |reason: String| DataError::Corrupt { path: path.to_path_buf(), reason };
-        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
-        let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupt(e.to_string()))?;
-        let meta = header.metadata().clone().ok_or_else(|| corrupt("no metadata header".into()))?;
-        let text = meta.get(HEADER_KEY).ok_or_else(|| corrupt(format!("metadata `{HEADER_KEY}` missing")))?;
-        // the version first, so that a file of another version says so rather than "corrupt"
-        let format = serde_json::from_str::<serde_json::Value>(text)
-            .ok()
-            .and_then(|v| v.get("format").and_then(|f| f.as_str()).map(str::to_string))
-            .ok_or_else(|| corrupt("header has no format version".into()))?;
-        if format != FORMAT_VERSION {
-            return Err(DataError::Version {
-                path: path.to_path_buf(),
-                found: format,
-                expected: FORMAT_VERSION.into(),
-            });
-        }
-        let header: Header = serde_json::from_str(text).map_err(|e| corrupt(format!("header: {e}")))?;
-        let tensor = |name: &str, dtype: Dtype| -> Result<TensorView, DataError> {
-            let t = st.tensor(name).map_err(|_| corrupt(format!("tensor `{name}` missing")))?;
-            if t.dtype() != dtype {
-                return Err(corrupt(format!("tensor `{name}` is {:?}, expected {dtype:?}", t.dtype())));
-            }
-            Ok(t)
-        };
-        let f32s = |t: &TensorView| -> Vec<f32> {
-            t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
-        };
-        let i64s = |t: &TensorView| -> Vec<i64> {
-            t.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect()
-        };
-        let pose_t = tensor("gripper_pose", Dtype::F32)?;
-        let n = pose_t.shape().first().copied().unwrap_or(0);
-        if pose_t.shape() != [n, 7] {
-            return Err(corrupt(format!("gripper_pose has shape {:?}", pose_t.shape())));
-        }
-        let pose = f32s(&pose_t);
-        let open = f32s(&tensor("gripper_open_amount", Dtype::F32)?);
-        let ignore = tensor("ignore_collisions", Dtype::U8)?.data().to_vec();
-        if open.len() != n || ignore.len() != n {
-            return Err(corrupt("per-step tensors disagree on the step count".into()));
-        }
-        let states = (0..n)
-            .map(|i| {
-                let p = &pose[7 * i..7 * i + 7];
-                GripperState {
-                    position: Vector::new(p[0], p[1], p[2]),
-                    rotation: Rotation::from_xyzw(p[3], p[4], p[5], p[6]),
-                    open_amount: open[i],
-                    ignore_collisions: ignore[i] != 0,
-                }
-            })
-            .collect();
-        let to_steps = |v: Vec<i64>, what: &str| -> Result<Vec<usize>, DataError> {
-            v.into_iter()
-                .map(|k| {
-                    usize::try_from(k)
-                        .ok()
-                        .filter(|&k| k < n.max(1))
-                        .ok_or_else(|| corrupt(format!("{what} index {k} out of range")))
-                })
-                .collect()
-        };
-        let keyframes = to_steps(i64s(&tensor("keyframes", Dtype::I64)?), "keyframe")?;
-        let steps = to_steps(i64s(&tensor("frame_steps", Dtype::I64)?), "frame")?;
-        let rgb_t = tensor("front_rgb", Dtype::U8)?;
-        let shape = rgb_t.shape().to_vec();
-        if shape.len() != 4 || shape[0] != steps.len() || shape[3] != 3 {
-            return Err(corrupt(format!("front_rgb has shape {shape:?}")));
-        }
-        let (h, w) = (shape[1], shape[2]);
-        let depth_t = tensor("front_depth", Dtype::F32)?;
-        let seg_t = tensor("front_seg", Dtype::U16)?;
-        if depth_t.shape() != [steps.len(), h, w] || seg_t.shape() != [steps.len(), h, w] {
-            return Err(corrupt("front_depth / front_seg shapes disagree with front_rgb".into()));
-        }
-        let intr = f32s(&tensor("front_intrinsics", Dtype::F32)?);
-        let extr = f32s(&tensor("front_extrinsics", Dtype::F32)?);
-        if intr.len() != 9 || extr.len() != 16 {
-            return Err(corrupt("camera tensors have the wrong size".into()));
-        }
-        let vrgb_t = tensor("view_rgb", Dtype::U8)?;
-        let vshape = vrgb_t.shape().to_vec();
-        if vshape.len() != 5 || vshape[0] != steps.len() || vshape[2] != vshape[3] || vshape[4] != 3 {
-            return Err(corrupt(format!("view_rgb has shape {vshape:?}")));
-        }
-        let (nv, vs) = (vshape[1], vshape[2]);
-        let vintr = f32s(&tensor("view_intrinsics", Dtype::F32)?);
-        let vextr = f32s(&tensor("view_extrinsics", Dtype::F32)?);
-        if vintr.len() != 9 || vextr.len() != 16 * nv {
-            return Err(corrupt("view camera tensors have the wrong size".into()));
-        }
-        let mut view_intrinsics = [0.0; 9];
-        view_intrinsics.copy_from_slice(&vintr);
-        let view_extrinsics = vextr.chunks_exact(16).map(|c| c.try_into().unwrap_or([0.0; 16])).collect();
-        let mut intrinsics = [0.0; 9];
-        intrinsics.copy_from_slice(&intr);
-        let mut extrinsics = [0.0; 16];
-        extrinsics.copy_from_slice(&extr);
+        let r = Reader::new(bytes, path)?;
+        let header = r.header(bytes)?;
+        let states = r.states()?;
+        let n = states.len();
+        let keyframes = r.steps("keyframes", "keyframe", n)?;
+        let frames = r.frames(r.steps("frame_steps", "frame", n)?)?;
         Ok(Episode {
             skill: header.skill,
             suite: header.suite,
@@ -312,20 +219,7 @@ impl Episode {
             segmentation: header.segmentation,
             states,
             keyframes,
-            frames: Frames {
-                width: w,
-                height: h,
-                steps,
-                rgb: rgb_t.data().to_vec(),
-                depth: f32s(&depth_t),
-                seg: seg_t.data().chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
-                intrinsics,
-                extrinsics,
-                view_size: vs,
-                view_rgb: vrgb_t.data().to_vec(),
-                view_intrinsics,
-                view_extrinsics,
-            },
+            frames,
         })
     }
 }
@@ -395,5 +289,150 @@ mod tests {
     fn missing_file_is_named() {
         let err = Episode::read(Path::new("no/such/ep.safetensors")).unwrap_err();
         assert!(err.to_string().contains("no/such/ep.safetensors"), "{err}");
+    }
+}
+
+/// An episode file being read: its tensors by name and type, every failure naming the file.
+struct Reader<'a> {
+    st: safetensors::SafeTensors<'a>,
+    path: &'a Path,
+}
+
+fn f32s(t: &TensorView) -> Vec<f32> {
+    t.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+}
+
+fn i64s(t: &TensorView) -> Vec<i64> {
+    t.data().chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8]))).collect()
+}
+
+impl<'a> Reader<'a> {
+    fn new(bytes: &'a [u8], path: &'a Path) -> Result<Reader<'a>, DataError> {
+        let corrupt = |reason: String| DataError::Corrupt { path: path.to_path_buf(), reason };
+        let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| corrupt(e.to_string()))?;
+        Ok(Reader { st, path })
+    }
+
+    fn corrupt(&self, reason: String) -> DataError {
+        DataError::Corrupt { path: self.path.to_path_buf(), reason }
+    }
+
+    /// The JSON header, its format version checked first, so that a file of another version
+    /// says so rather than "corrupt".
+    fn header(&self, bytes: &[u8]) -> Result<Header, DataError> {
+        let (_, header) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| self.corrupt(e.to_string()))?;
+        let meta = header.metadata().clone().ok_or_else(|| self.corrupt("no metadata header".into()))?;
+        let text = meta.get(HEADER_KEY).ok_or_else(|| self.corrupt(format!("metadata `{HEADER_KEY}` missing")))?;
+        let format = serde_json::from_str::<serde_json::Value>(text)
+            .ok()
+            .and_then(|v| v.get("format").and_then(|f| f.as_str()).map(str::to_string))
+            .ok_or_else(|| self.corrupt("header has no format version".into()))?;
+        if format != FORMAT_VERSION {
+            return Err(DataError::Version {
+                path: self.path.to_path_buf(),
+                found: format,
+                expected: FORMAT_VERSION.into(),
+            });
+        }
+        serde_json::from_str(text).map_err(|e| self.corrupt(format!("header: {e}")))
+    }
+
+    fn tensor(&self, name: &str, dtype: Dtype) -> Result<TensorView<'a>, DataError> {
+        let t = self.st.tensor(name).map_err(|_| self.corrupt(format!("tensor `{name}` missing")))?;
+        if t.dtype() != dtype {
+            return Err(self.corrupt(format!("tensor `{name}` is {:?}, expected {dtype:?}", t.dtype())));
+        }
+        Ok(t)
+    }
+
+    /// The gripper's state at every physics step.
+    fn states(&self) -> Result<Vec<GripperState>, DataError> {
+        let pose_t = self.tensor("gripper_pose", Dtype::F32)?;
+        let n = pose_t.shape().first().copied().unwrap_or(0);
+        if pose_t.shape() != [n, 7] {
+            return Err(self.corrupt(format!("gripper_pose has shape {:?}", pose_t.shape())));
+        }
+        let pose = f32s(&pose_t);
+        let open = f32s(&self.tensor("gripper_open_amount", Dtype::F32)?);
+        let ignore = self.tensor("ignore_collisions", Dtype::U8)?.data().to_vec();
+        if open.len() != n || ignore.len() != n {
+            return Err(self.corrupt("per-step tensors disagree on the step count".into()));
+        }
+        Ok((0..n)
+            .map(|i| {
+                let p = &pose[7 * i..7 * i + 7];
+                GripperState {
+                    position: Vector::new(p[0], p[1], p[2]),
+                    rotation: Rotation::from_xyzw(p[3], p[4], p[5], p[6]),
+                    open_amount: open[i],
+                    ignore_collisions: ignore[i] != 0,
+                }
+            })
+            .collect())
+    }
+
+    /// Step indices (of `n` steps) stored in tensor `name`.
+    fn steps(&self, name: &str, what: &str, n: usize) -> Result<Vec<usize>, DataError> {
+        i64s(&self.tensor(name, Dtype::I64)?)
+            .into_iter()
+            .map(|k| {
+                usize::try_from(k)
+                    .ok()
+                    .filter(|&k| k < n.max(1))
+                    .ok_or_else(|| self.corrupt(format!("{what} index {k} out of range")))
+            })
+            .collect()
+    }
+
+    /// The camera frames at `steps`: the front RGB-D camera and its segmentation, and the views.
+    fn frames(&self, steps: Vec<usize>) -> Result<Frames, DataError> {
+        let rgb_t = self.tensor("front_rgb", Dtype::U8)?;
+        let shape = rgb_t.shape().to_vec();
+        if shape.len() != 4 || shape[0] != steps.len() || shape[3] != 3 {
+            return Err(self.corrupt(format!("front_rgb has shape {shape:?}")));
+        }
+        let (h, w) = (shape[1], shape[2]);
+        let depth_t = self.tensor("front_depth", Dtype::F32)?;
+        let seg_t = self.tensor("front_seg", Dtype::U16)?;
+        if depth_t.shape() != [steps.len(), h, w] || seg_t.shape() != [steps.len(), h, w] {
+            return Err(self.corrupt("front_depth / front_seg shapes disagree with front_rgb".into()));
+        }
+        let intr = f32s(&self.tensor("front_intrinsics", Dtype::F32)?);
+        let extr = f32s(&self.tensor("front_extrinsics", Dtype::F32)?);
+        if intr.len() != 9 || extr.len() != 16 {
+            return Err(self.corrupt("camera tensors have the wrong size".into()));
+        }
+        let vrgb_t = self.tensor("view_rgb", Dtype::U8)?;
+        let vshape = vrgb_t.shape().to_vec();
+        if vshape.len() != 5 || vshape[0] != steps.len() || vshape[2] != vshape[3] || vshape[4] != 3 {
+            return Err(self.corrupt(format!("view_rgb has shape {vshape:?}")));
+        }
+        let (nv, vs) = (vshape[1], vshape[2]);
+        let vintr = f32s(&self.tensor("view_intrinsics", Dtype::F32)?);
+        let vextr = f32s(&self.tensor("view_extrinsics", Dtype::F32)?);
+        if vintr.len() != 9 || vextr.len() != 16 * nv {
+            return Err(self.corrupt("view camera tensors have the wrong size".into()));
+        }
+        let mut view_intrinsics = [0.0; 9];
+        view_intrinsics.copy_from_slice(&vintr);
+        let view_extrinsics = vextr.chunks_exact(16).map(|c| c.try_into().unwrap_or([0.0; 16])).collect();
+        let mut intrinsics = [0.0; 9];
+        intrinsics.copy_from_slice(&intr);
+        let mut extrinsics = [0.0; 16];
+        extrinsics.copy_from_slice(&extr);
+        Ok(Frames {
+            width: w,
+            height: h,
+            steps,
+            rgb: rgb_t.data().to_vec(),
+            depth: f32s(&depth_t),
+            seg: seg_t.data().chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]])).collect(),
+            intrinsics,
+            extrinsics,
+            view_size: vs,
+            view_rgb: vrgb_t.data().to_vec(),
+            view_intrinsics,
+            view_extrinsics,
+        })
     }
 }

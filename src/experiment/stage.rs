@@ -158,6 +158,15 @@ impl Progress {
     }
 }
 
+/// The weights, LAMB's moments and the loop's state (with the bank and the run's progress).
+fn save_checkpoint(run: &mut Run, opt: &Lamb) -> Result<()> {
+    run.state.optimizer_steps = opt.steps;
+    run.state.bank = run.policy.bank.clone();
+    run.state.extra = run.extra();
+    checkpoint::save(&run.opts.run_dir, &run.policy, opt, &run.state)?;
+    Ok(())
+}
+
 /// Train stage `m`'s remaining iterations, logging every `log_every` and checkpointing every
 /// `checkpoint_every` and at the end. `Ok(false)` when `stop_after` stopped it (as if killed).
 pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillData>, m: usize) -> Result<bool> {
@@ -243,23 +252,20 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
         }
         progress.update(run, m, loss);
         let at_end = run.state.iteration == st.iterations;
+        if at_end {
+            run.summaries.push(StageSummary {
+                stage: m,
+                skills: st.skills.clone(),
+                iterations: st.iterations,
+                // at the stage's end: with any slot that opened during it
+                trainable_params: stage.opt.trainable(),
+                total_params,
+                seconds: progress.start.elapsed().as_secs_f64(),
+                final_loss: loss,
+            });
+        }
         if run.state.iteration % t.checkpoint_every == 0 || at_end {
-            if at_end {
-                run.summaries.push(StageSummary {
-                    stage: m,
-                    skills: st.skills.clone(),
-                    iterations: st.iterations,
-                    // at the stage's end: with any slot that opened during it
-                    trainable_params: stage.opt.trainable(),
-                    total_params,
-                    seconds: progress.start.elapsed().as_secs_f64(),
-                    final_loss: loss,
-                });
-            }
-            run.state.optimizer_steps = stage.opt.steps;
-            run.state.bank = run.policy.bank.clone();
-            run.state.extra = run.extra();
-            checkpoint::save(&opts.run_dir, &run.policy, &stage.opt, &run.state)?;
+            save_checkpoint(run, &stage.opt)?;
         }
     }
     progress.bar.finish_and_clear();

@@ -92,6 +92,26 @@ enum Latents {
     Skill(Vec<Tensor>),
 }
 
+/// The embedded inputs of one pass.
+struct Embedded {
+    /// `[b, t, p^3 f]`: each token's voxels, channels last.
+    patches: Tensor,
+    /// `[b, t, token_dim / 2]`: the patch embeddings.
+    vox_tokens: Tensor,
+    /// `[b, lang_len + t, token_dim]`: language then voxel tokens, positions added.
+    seq: Tensor,
+}
+
+/// The translation head's result and what the pooled head reads of it.
+struct Translated {
+    /// Each token's decoded features with its patch token (and the token convolution).
+    u: Tensor,
+    /// `[b, action_grid^3]`.
+    translation: Tensor,
+    /// `voxel_conv`'s per-voxel features.
+    vfeat: Option<Tensor>,
+}
+
 #[derive(Debug, Clone)]
 pub struct PerceiverIO {
     cfg: ModelConfig,
@@ -260,13 +280,35 @@ impl PerceiverIO {
         if level >= c.levels() {
             candle_core::bail!("pass {level} of a model with {} pass(es)", c.levels());
         }
-        let (n, p) = (c.grid, c.patch);
-        let f = CHANNELS;
         let (b, ch, nx, ny, nz) = voxels.dims5()?;
+        let n = c.grid;
         if ch != CHANNELS || nx != n || ny != n || nz != n {
             candle_core::bail!("voxels: got [{b}, {ch}, {nx}, {ny}, {nz}], want [b, {CHANNELS}, {n}, {n}, {n}]");
         }
-        let q = n / p;
+        // inputs -> tokens -> latents (cross-attention, self-attention) -> decoded tokens -> heads
+        let emb = self.embed(voxels, proprio, lang, level)?;
+        let (x, codes) = self.initial_latents(b, codes)?;
+        let mut x = self.cross.forward(&x, Some(&emb.seq), codes)?;
+        for blk in &self.blocks {
+            x = blk.forward(&x, None, codes)?;
+        }
+        // decoder back to the voxel tokens (no residual); PerAct decodes the language positions too
+        // and drops them, which changes nothing else, so they are not decoded here
+        let dec = self.decoder.forward_coded(
+            &self.decoder_norm_q.forward(&emb.seq.narrow(1, c.lang_len, c.tokens())?)?,
+            &self.decoder_norm_ctx.forward(&x)?,
+            codes,
+        )?;
+        let tr = self.translation_head(voxels, &emb, &dec)?;
+        self.pooled_head(tr, &x, at)
+    }
+
+    /// Patch tokens (with proprio) after the projected language, positions added: the sequence
+    /// the latents attend to.
+    fn embed(&self, voxels: &Tensor, proprio: &Tensor, lang: &Tensor, level: usize) -> Result<Embedded> {
+        let c = &self.cfg;
+        let (p, f) = (c.patch, CHANNELS);
+        let b = voxels.dim(0)?;
         let t = c.tokens();
         // patchify the channel-first grid: [b, f, q, p, q, p, q, p] -> [b, q, q, q, p, p, p, f] -> [b, t, p^3 f]
         let patches = patchify(voxels, p)?.reshape((b, t, p * p * p * f))?;
@@ -284,33 +326,36 @@ impl PerceiverIO {
                 self.level.as_ref().ok_or_else(|| candle_core::Error::Msg("a second pass without c2f.level".into()))?;
             seq = seq.broadcast_add(l)?;
         }
-        // latents
-        let (mut x, codes) = match (&self.latents, codes) {
+        Ok(Embedded { patches, vox_tokens, seq })
+    }
+
+    /// PerAct's shared latents, or with SEP each sample's skill latents (and the codes the LoRA
+    /// of every attention block reads).
+    fn initial_latents<'c>(&self, b: usize, codes: Option<&'c Codes>) -> Result<(Tensor, Option<&'c Codes>)> {
+        let c = &self.cfg;
+        match (&self.latents, codes) {
             (Latents::Shared(l), _) => {
-                (l.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?, None)
+                Ok((l.unsqueeze(0)?.broadcast_as((b, c.latents, c.latent_dim))?.contiguous()?, None))
             }
             (Latents::Skill(per), Some(codes)) => {
                 if codes.index.dim(0)? != b {
                     candle_core::bail!("{} skill codes for a batch of {b}", codes.index.dim(0)?);
                 }
-                (codes.gather(per)?, Some(codes))
+                Ok((codes.gather(per)?, Some(codes)))
             }
             (Latents::Skill(_), None) => candle_core::bail!("a model with SEP needs the samples' skill codes"),
-        };
-        x = self.cross.forward(&x, Some(&seq), codes)?;
-        for blk in &self.blocks {
-            x = blk.forward(&x, None, codes)?;
         }
-        // decoder back to the voxel tokens (no residual); PerAct decodes the language positions too
-        // and drops them, which changes nothing else, so they are not decoded here
-        let dec = self.decoder.forward_coded(
-            &self.decoder_norm_q.forward(&seq.narrow(1, c.lang_len, t)?)?,
-            &self.decoder_norm_ctx.forward(&x)?,
-            codes,
-        )?;
-        // translation: each token's p^3 voxel logits from its decoded features and its patch token,
-        // unpatchified to the grid: [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
-        let mut u = Tensor::cat(&[&dec, &vox_tokens], D::Minus1)?;
+    }
+
+    /// Translation: each token's p^3 voxel logits from its decoded features and its patch token
+    /// (and the per-voxel skip), unpatchified to the action grid.
+    fn translation_head(&self, voxels: &Tensor, emb: &Embedded, dec: &Tensor) -> Result<Translated> {
+        let c = &self.cfg;
+        let (p, f) = (c.patch, CHANNELS);
+        let q = c.grid / p;
+        let t = c.tokens();
+        let b = voxels.dim(0)?;
+        let mut u = Tensor::cat(&[dec, &emb.vox_tokens], D::Minus1)?;
         if let Some((reduce, mix, idx)) = &self.conv {
             // 3x3x3 over the token grid: gather the 27 neighbours' reduced features (zero row at t)
             let r = lrelu(&reduce.forward(&u)?)?;
@@ -331,7 +376,7 @@ impl PerceiverIO {
             // sum_j gate(u)[j] * lrelu(d0_j(voxel)), fused (`kernels::voxel_skip`)
             let wb = with_bias(voxel, "skip.voxel")?;
             let g = gate.forward(&u)?.reshape((b * t, c.voxel_skip))?;
-            let mut x = patches.reshape((b * t, p * p * p, f))?;
+            let mut x = emb.patches.reshape((b * t, p * p * p, f))?;
             if let Some(h) = &vfeat {
                 // each voxel's neighbourhood features join its own channels
                 x = Tensor::cat(&[&x, h], 2)?;
@@ -349,11 +394,23 @@ impl PerceiverIO {
             };
             logits = (logits + s)?;
         }
-        // on the action grid: with trans_up, each token has (p * up)^3 cells of an (n * up)^3 grid
+        // on the action grid: with trans_up, each token has (p * up)^3 cells of an (n * up)^3 grid,
+        // unpatchified [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
         let (n, p) = (c.action_grid(), p * c.trans_up);
         let translation =
             logits.reshape(vec![b, q, q, q, p, p, p])?.permute(vec![0, 1, 4, 2, 5, 3, 6])?.reshape((b, n * n * n))?;
-        // pooled features: max over tokens and over latents (and the target token's features)
+        Ok(Translated { u, translation, vfeat })
+    }
+
+    /// Rotation, gripper and collision from pooled features: max over tokens and over latents
+    /// (and, with `local_head`, the target token's features and its voxel window).
+    fn pooled_head(&self, tr: Translated, x: &Tensor, at: Option<&Tensor>) -> Result<QOutput> {
+        let c = &self.cfg;
+        let Translated { u, translation, vfeat } = tr;
+        let b = u.dim(0)?;
+        let t = c.tokens();
+        let q = c.grid / c.patch;
+        let (n, p) = (c.action_grid(), c.patch * c.trans_up);
         let mut feats = vec![u.max(1)?, x.max(1)?];
         if c.local_head {
             let flat = match at {

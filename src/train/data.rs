@@ -277,7 +277,7 @@ impl Batcher {
 }
 
 /// `b` synthetic training samples for speed measurements (`cargo bench --bench policy`,
-/// `examples/step_speed.rs`): voxels and language tokens uniform in [-1, 1) from the seeded
+/// `diagnostics/step_speed.rs`): voxels and language tokens uniform in [-1, 1) from the seeded
 /// stream `"bench-policy"`, fixed proprio and targets, alternating two skills.
 pub fn synthetic_samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> {
     let mut rng = crate::util::rng_for(0, "bench-policy");
