@@ -1,5 +1,6 @@
 //! `nbagent train --setting NAME|PATH`: train a setting's stages (see `experiment`).
 
+use crate::config::setting::Method;
 use crate::config::Setting;
 use crate::experiment::{run as train, RunOptions};
 use anyhow::Result;
@@ -72,8 +73,10 @@ pub fn build_setting(
         setting = setting.with_order(o, std::path::Path::new(name))?;
     }
     if let Some(m) = method {
-        setting.method = crate::config::setting::Method::parse(m)
-            .ok_or_else(|| anyhow::anyhow!("--method {m:?}: one of joint, ft, er, lwf, nbagent"))?;
+        setting.method = crate::config::setting::Method::parse(m).ok_or_else(|| {
+            let names: Vec<&str> = Method::ALL.iter().map(|m| m.name()).collect();
+            anyhow::anyhow!("--method {m:?}: one of {}", names.join(", "))
+        })?;
         if setting.method == crate::config::setting::Method::Joint && setting.stages.len() != 1 {
             anyhow::bail!(
                 "--method joint: joint training is one stage; use a joint setting (kitchen-joint, living-joint)"

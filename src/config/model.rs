@@ -75,29 +75,15 @@ pub struct ModelConfig {
     /// before the option existed were trained with.
     #[serde(default)]
     pub local_head: bool,
-    /// Channels of a 3x3x3 convolution over the token grid after the decoder (0 = none): each
-    /// token's decoded features are reduced to this many, its 27 neighbours' (zero outside the
-    /// grid) are concatenated and mapped back, and the result is added to the token's features
-    /// before the heads. PerAct's upsampling convolutions give its translation head this
-    /// neighbourhood; here it lets an empty token (a target in free space) see what is beside it.
-    /// Absent means 0, what checkpoints written before the option existed were trained with.
-    #[serde(default)]
-    pub token_conv: usize,
-    /// Translation cells per voxel side (1 or 2): with 2 the translation head names one of
-    /// `(2 grid)^3` cells (1.6 cm at 32^3) while the input stays `grid^3`; each token gives its
-    /// `(2 patch)^3` cells' logits and the voxel skip's term is shared by a voxel's 8 cells.
-    /// Absent means 1, what checkpoints written before the option existed were trained with.
-    #[serde(default = "default_trans_up")]
-    pub trans_up: usize,
-    /// Width (standard deviation, in cells of the action grid) of a Gaussian translation target
-    /// (0 = PerAct's one-hot cross-entropy). With `s > 0` the translation loss is the
-    /// cross-entropy against a Gaussian over the cells within `2 s` of the demonstrated one,
-    /// normalised to sum to one (RVT's heatmap target), so a prediction one cell off costs less
-    /// than one across the table. A training-loss key kept with the model because the policy's
-    /// loss reads it. Absent means 0, what checkpoints written before the option existed were
-    /// trained with.
-    #[serde(default)]
-    pub trans_sigma: f64,
+    /// Keys of options that were removed (`token_conv`, `trans_up`, `trans_sigma`: off in every
+    /// preset and no help, see docs/results.md): a checkpoint written before holds them at the
+    /// value they always had (0, 1, 0), which reads; any other value is refused by name.
+    #[serde(default, skip_serializing)]
+    pub token_conv: Retired,
+    #[serde(default, skip_serializing)]
+    pub trans_up: Retired,
+    #[serde(default, skip_serializing)]
+    pub trans_sigma: Retired,
     /// Coarse-to-fine (C2F-ARM's idea, RVT-2's two stages; 0 = off, PerAct's one pass): the side,
     /// in metres, of a second grid of `grid^3` voxels centred on the first pass's translation.
     /// The same network, with a learned level vector added to its input sequence, reads that
@@ -116,8 +102,46 @@ fn default_voxel_conv_size() -> usize {
     3
 }
 
-fn default_trans_up() -> usize {
-    1
+/// A removed option's key: absent, or the one value the option was ever used at. Two configs
+/// are equal whatever their retired keys say (they change nothing).
+#[derive(Debug, Clone, Copy, Default, Deserialize)]
+#[serde(from = "Option<Number>")]
+pub struct Retired(Option<f64>);
+
+/// An integer or a float, as a TOML or JSON number.
+#[derive(Deserialize)]
+#[serde(untagged)]
+enum Number {
+    Int(i64),
+    Float(f64),
+}
+
+impl From<Option<Number>> for Retired {
+    fn from(n: Option<Number>) -> Retired {
+        Retired(n.map(|n| match n {
+            Number::Int(i) => i as f64,
+            Number::Float(f) => f,
+        }))
+    }
+}
+
+impl PartialEq for Retired {
+    fn eq(&self, _: &Retired) -> bool {
+        true
+    }
+}
+
+impl Retired {
+    fn check(&self, src: &Source, key: &str, only: f64) -> Result<(), ConfigError> {
+        match self.0 {
+            Some(v) if v != only => Err(src.invalid(
+                key,
+                v,
+                &format!("{only} or absent: the option was removed (docs/results.md has what it measured)"),
+            )),
+            _ => Ok(()),
+        }
+    }
 }
 
 fn default_bank_slots() -> usize {
@@ -147,9 +171,9 @@ impl ModelConfig {
         ModelConfig { voxel_skip: 0, voxel_conv: 0, local_head: false, local_window: 0, ..self.clone() }
     }
 
-    /// Cells a side of the translation output (`grid * trans_up`): the grid actions are named on.
+    /// Cells a side of the translation output: the grid actions are named on (the voxel grid).
     pub fn action_grid(&self) -> usize {
-        self.grid * self.trans_up
+        self.grid
     }
 
     /// Passes of the policy: 2 with coarse-to-fine, else 1.
@@ -190,11 +214,9 @@ impl ModelConfig {
             check_range(src, k, v, 1, 4096)?;
         }
         check_range(src, "depth", self.depth, 0, 32)?;
-        check_range(src, "token_conv", self.token_conv, 0, 256)?;
-        check_range(src, "trans_up", self.trans_up, 1, 2)?;
-        if !(0.0..=4.0).contains(&self.trans_sigma) {
-            return Err(src.invalid("trans_sigma", self.trans_sigma, "0 (one-hot) to 4 cells"));
-        }
+        self.token_conv.check(src, "token_conv", 0.0)?;
+        self.trans_up.check(src, "trans_up", 1.0)?;
+        self.trans_sigma.check(src, "trans_sigma", 0.0)?;
         if self.c2f_extent != 0.0 && !(0.05..=1.0).contains(&self.c2f_extent) {
             return Err(src.invalid("c2f_extent", self.c2f_extent, "0 (one pass) or a crop side of 0.05 to 1.0 m"));
         }
@@ -213,9 +235,6 @@ impl ModelConfig {
         check_range(src, "local_window", self.local_window, 0, 9)?;
         if self.local_window > 0 && (self.local_window % 2 == 0 || !self.local_head || self.voxel_conv == 0) {
             return Err(src.invalid("local_window", self.local_window, "0, or odd with local_head and voxel_conv"));
-        }
-        if self.local_window > 0 && self.trans_up != 1 {
-            return Err(src.invalid("local_window", self.local_window, "0 with trans_up = 2"));
         }
         if self.voxel_conv_size != 3 && self.voxel_conv_size != 5 {
             return Err(src.invalid("voxel_conv_size", self.voxel_conv_size, "3 or 5"));
@@ -272,12 +291,22 @@ mod tests {
             assert!(named, "{k} = {v}: {err}");
         }
         assert_eq!(keyed("voxel_conv_size", "5").unwrap().voxel_conv_size, 5);
-        // the Gaussian translation target: absent is one-hot, out of range is an error naming it
-        assert_eq!(ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap().trans_sigma, 0.0);
-        let sigma = |v: &str| ModelConfig::from_toml(&format!("{cpu}\ntrans_sigma = {v}\n"), Path::new("m.toml"));
-        assert_eq!(sigma("1.5").unwrap().trans_sigma, 1.5);
-        let err = sigma("9.0").unwrap_err().to_string();
-        assert!(err.contains("trans_sigma") && err.contains('9'), "{err}");
+        // removed options: the value they always had reads (a config or a checkpoint written
+        // before), and the config is the same as without them; another value names the key
+        let shipped = ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap();
+        let old = format!("{cpu}\ntoken_conv = 0\ntrans_up = 1\ntrans_sigma = 0.0\n");
+        assert_eq!(ModelConfig::from_toml(&old, Path::new("old.toml")).unwrap(), shipped);
+        let json = serde_json::to_value(&shipped).unwrap();
+        assert!(json.get("trans_up").is_none(), "retired keys are not written");
+        let mut old_state = json.clone();
+        old_state["trans_up"] = serde_json::json!(1);
+        old_state["trans_sigma"] = serde_json::json!(0.0);
+        assert_eq!(serde_json::from_value::<ModelConfig>(old_state).unwrap(), shipped);
+        for (k, v) in [("trans_up", "2"), ("token_conv", "32"), ("trans_sigma", "1.0")] {
+            let err =
+                ModelConfig::from_toml(&format!("{cpu}\n{k} = {v}\n"), Path::new("m.toml")).unwrap_err().to_string();
+            assert!(err.contains(k) && err.contains("removed"), "{err}");
+        }
         // coarse-to-fine: absent is one pass, a crop side out of range names the key
         assert_eq!(ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap().levels(), 1);
         let c2f = |v: &str| ModelConfig::from_toml(&format!("{cpu}\nc2f_extent = {v}\n"), Path::new("m.toml"));

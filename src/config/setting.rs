@@ -66,8 +66,11 @@ impl Method {
         }
     }
 
+    /// Every method, in the order `--help` and errors list them.
+    pub const ALL: [Method; 5] = [Method::Joint, Method::Ft, Method::Er, Method::Lwf, Method::Nbagent];
+
     pub fn parse(s: &str) -> Option<Method> {
-        [Method::Joint, Method::Ft, Method::Er, Method::Lwf, Method::Nbagent].into_iter().find(|m| m.name() == s)
+        Method::ALL.into_iter().find(|m| m.name() == s)
     }
 }
 

@@ -8,9 +8,7 @@ use crate::model::policy::Policy;
 use crate::train::checkpoint;
 use crate::train::data::{load_skill, SkillData};
 use crate::train::lamb::Lamb;
-use crate::train::step::{
-    batch_grads, lr_at, open_slots, route_batch, train_new_slots, LogLine, LossTerms, StageSummary,
-};
+use crate::train::step::{batch_grads, lr_at, open_slots, route_batch, train_new_slots, LogLine, StageSummary};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -231,21 +229,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
         window_iters += 1;
         if run.state.iteration % t.log_every == 0 || run.state.iteration == st.iterations {
             let it_s = window_iters as f64 / window.elapsed().as_secs_f64().max(1e-9);
-            let LossTerms { trans, rot, grip, coll, extra } = p;
-            let line = LogLine {
-                stage: m,
-                iter: run.state.iteration,
-                loss,
-                trans,
-                rot,
-                grip,
-                coll,
-                extra,
-                lr,
-                grad_norm,
-                it_s,
-            };
-            writeln!(log, "{}", serde_json::to_string(&line)?)?;
+            writeln!(log, "{}", serde_json::to_string(&LogLine::of(m, run.state.iteration, p, lr, grad_norm, it_s))?)?;
             progress.bar.set_message(format!("loss {loss:.3}"));
             window = Instant::now();
             window_iters = 0;

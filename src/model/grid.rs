@@ -1,5 +1,5 @@
 //! The voxel grid as tokens: patchify (and its inverse order), Fourier positions of the token
-//! grid, the 3x3x3 neighbourhood of every token.
+//! grid.
 
 use crate::config::ModelConfig;
 use crate::voxel::CHANNELS;
@@ -109,31 +109,6 @@ pub fn fourier_positions(cfg: &ModelConfig, dev: &candle_core::Device) -> Result
         }
     }
     Tensor::from_vec(v, (1, seq, td), dev)
-}
-
-/// The 3x3x3 neighbours of every token of a `q^3` token grid (patchify order), 27 per token in
-/// (dx, dy, dz) order from -1 to 1, as row indices into the `q^3` token rows followed by one zero
-/// row (index `q^3`) that stands for every neighbour outside the grid.
-pub fn neighbour_index(q: usize, dev: &candle_core::Device) -> Result<Tensor> {
-    let t = q * q * q;
-    let mut v = Vec::with_capacity(t * 27);
-    for ix in 0..q as i64 {
-        for iy in 0..q as i64 {
-            for iz in 0..q as i64 {
-                for dx in -1..=1 {
-                    for dy in -1..=1 {
-                        for dz in -1..=1 {
-                            let (x, y, z) = (ix + dx, iy + dy, iz + dz);
-                            let inside = [x, y, z].iter().all(|&a| (0..q as i64).contains(&a));
-                            let qi = q as i64;
-                            v.push(if inside { ((x * qi + y) * qi + z) as u32 } else { t as u32 });
-                        }
-                    }
-                }
-            }
-        }
-    }
-    Tensor::from_vec(v, t * 27, dev)
 }
 
 #[cfg(test)]

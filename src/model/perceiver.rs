@@ -24,11 +24,11 @@
 //! the encoder cross-attention (the paper's Eq. 13 writes the inputs as queries; its shapes are
 //! those of the decoder). Parameter groups for freezing: [`Group`].
 
-pub use super::grid::{fourier_bands, fourier_positions, neighbour_index, patchify, FOURIER_BANDS};
+pub use super::grid::{fourier_bands, fourier_positions, patchify, FOURIER_BANDS};
 pub use super::groups::Group;
 use super::layers::{linear, Linear};
 use super::layers::{Attention, FeedForward, LayerNorm};
-pub use super::loss::{gaussian_target, q_loss, q_loss_parts, q_loss_parts_soft, QOutput, QTargets};
+pub use super::loss::{q_loss, q_loss_parts, QOutput, QTargets};
 use super::sep::Codes;
 use crate::config::ModelConfig;
 use crate::voxel::{CHANNELS, ROTATION_BINS};
@@ -137,9 +137,6 @@ pub struct PerceiverIO {
     /// `voxel_conv`: the sparse convolution's `[w | b]` (`model::vconv`), whose features join each
     /// voxel's channels at the skip's input.
     vconv: Option<Linear>,
-    /// `token_conv`: the reduction, the mixing layer over the 27 neighbours, and the gather
-    /// index into the zero-padded token rows (`[t * 27]`, `t` = the zero row).
-    conv: Option<(Linear, Linear, Tensor)>,
     pooled_norm: LayerNorm,
     pooled_hidden: Linear,
     pooled_out: Linear,
@@ -208,7 +205,7 @@ impl PerceiverIO {
             decoder_norm_q: LayerNorm::new(td, vb.pp("decoder.norm_q"))?,
             decoder_norm_ctx: LayerNorm::new(cfg.latent_dim, vb.pp("decoder.norm_ctx"))?,
             decoder,
-            trans: linear(td + td / 2, (p * cfg.trans_up).pow(3), vb.pp("trans"))?,
+            trans: linear(td + td / 2, p.pow(3), vb.pp("trans"))?,
             skip: match cfg.voxel_skip {
                 0 => None,
                 k => Some((
@@ -219,14 +216,6 @@ impl PerceiverIO {
             vconv: match cfg.voxel_conv {
                 0 => None,
                 m => Some(linear(super::vconv::conv_inputs(cfg.voxel_conv_size), m, vb.pp("skip.conv"))?),
-            },
-            conv: match cfg.token_conv {
-                0 => None,
-                k => Some((
-                    linear(td + td / 2, k, vb.pp("conv.reduce"))?,
-                    linear(27 * k, td + td / 2, vb.pp("conv.mix"))?,
-                    neighbour_index(cfg.grid / p, vb.device())?,
-                )),
             },
             pooled_norm: LayerNorm::new(pooled_dim, vb.pp("pooled.norm"))?,
             pooled_hidden: linear(pooled_dim, 64, vb.pp("pooled.hidden"))?,
@@ -355,15 +344,7 @@ impl PerceiverIO {
         let q = c.grid / p;
         let t = c.tokens();
         let b = voxels.dim(0)?;
-        let mut u = Tensor::cat(&[dec, &emb.vox_tokens], D::Minus1)?;
-        if let Some((reduce, mix, idx)) = &self.conv {
-            // 3x3x3 over the token grid: gather the 27 neighbours' reduced features (zero row at t)
-            let r = lrelu(&reduce.forward(&u)?)?;
-            let k = c.token_conv;
-            let padded = Tensor::cat(&[&r, &Tensor::zeros((b, 1, k), r.dtype(), r.device())?], 1)?;
-            let nb = padded.index_select(idx, 1)?.reshape((b, t, 27 * k))?;
-            u = (&u + lrelu(&mix.forward(&nb)?)?)?;
-        }
+        let u = Tensor::cat(&[dec, &emb.vox_tokens], D::Minus1)?;
         let mut logits = self.trans.forward(&u)?;
         // `voxel_conv`: each voxel's features from its neighbourhood, [b t, p^3, m] in patch order
         let vfeat = match &self.vconv {
@@ -383,20 +364,10 @@ impl PerceiverIO {
             }
             // the voxels' own channels are data: the backward's dx covers the convolution's features
             let s = crate::kernels::voxel_skip_dx_from(&x, &wb, &g, LRELU, CHANNELS)?;
-            let s = match c.trans_up {
-                1 => s.reshape((b, t, p * p * p))?,
-                // each voxel's term on its up^3 cells: (p, up) per axis merges into the token's p * up
-                up => s
-                    .reshape(vec![b, t, p, 1, p, 1, p, 1])?
-                    .broadcast_as(vec![b, t, p, up, p, up, p, up])?
-                    .contiguous()?
-                    .reshape((b, t, (p * up).pow(3)))?,
-            };
-            logits = (logits + s)?;
+            logits = (logits + s.reshape((b, t, p * p * p))?)?;
         }
-        // on the action grid: with trans_up, each token has (p * up)^3 cells of an (n * up)^3 grid,
-        // unpatchified [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
-        let (n, p) = (c.action_grid(), p * c.trans_up);
+        // unpatchified to the grid: [b, q, q, q, p, p, p] -> [b, q, p, q, p, q, p]
+        let n = c.grid;
         let translation =
             logits.reshape(vec![b, q, q, q, p, p, p])?.permute(vec![0, 1, 4, 2, 5, 3, 6])?.reshape((b, n * n * n))?;
         Ok(Translated { u, translation, vfeat })
@@ -410,7 +381,7 @@ impl PerceiverIO {
         let b = u.dim(0)?;
         let t = c.tokens();
         let q = c.grid / c.patch;
-        let (n, p) = (c.action_grid(), c.patch * c.trans_up);
+        let (n, p) = (c.grid, c.patch);
         let mut feats = vec![u.max(1)?, x.max(1)?];
         if c.local_head {
             let flat = match at {

@@ -184,68 +184,6 @@ fn local_window_reads_the_features_around_the_target() {
     assert!(checked >= 16, "{checked} entries checked");
 }
 
-/// `trans_up = 2`: the translation names cells of a (2 grid)^3 grid, and through the voxel
-/// skip (patch embedding zeroed) a voxel's contents move exactly its own 8 cells' logits.
-#[test]
-fn trans_up_gives_each_voxel_its_eight_cells() {
-    let dev = Device::Cpu;
-    let cfg = ModelConfig { trans_up: 2, local_head: true, ..ModelConfig::tiny() };
-    assert_eq!(cfg.action_grid(), 32);
-    let map = VarMap::new();
-    let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
-    let (v, p, l, _) = batch(&cfg, 2, &dev);
-    let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
-    let out = m.forward(&v, &p, &l, None).unwrap();
-    assert_eq!(out.translation.dims(), &[2, 32 * 32 * 32]);
-    let patch = map.data().lock().unwrap().get("patch.weight").unwrap().clone();
-    patch.set(&patch.as_tensor().zeros_like().unwrap()).unwrap();
-    let (n, na) = (cfg.grid, cfg.action_grid());
-    let logits =
-        |v: &Tensor| -> Vec<f64> { m.forward(v, &p, &l, None).unwrap().translation.get(0).unwrap().to_vec1().unwrap() };
-    let before = logits(&v);
-    let mut flat: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
-    let (x, y, z) = (5, 2, 11);
-    for c in 0..CHANNELS {
-        flat[c * n * n * n + (x * n + y) * n + z] += 3.0;
-    }
-    let after = logits(&Tensor::from_vec(flat, v.shape(), &dev).unwrap());
-    for (i, (a, b)) in after.iter().zip(&before).enumerate() {
-        let (cx, cy, cz) = (i / (na * na), i / na % na, i % na);
-        let own = (cx / 2, cy / 2, cz / 2) == (x, y, z);
-        assert_eq!((a - b).abs() > 1e-9, own, "cell ({cx}, {cy}, {cz}) moved: {}", a - b);
-    }
-}
-
-/// `token_conv`: the neighbour index of a 4^3 token grid, and the translation loss's
-/// gradients through the gather (f64, central differences).
-#[test]
-fn token_conv_gathers_neighbours_and_its_gradients_are_right() {
-    let dev = Device::Cpu;
-    let idx: Vec<u32> = neighbour_index(4, &dev).unwrap().to_vec1().unwrap();
-    assert_eq!(idx.len(), 64 * 27);
-    // token 0 (corner): 8 neighbours inside, the centre (offset 13) is itself
-    let corner = &idx[..27];
-    assert_eq!(corner.iter().filter(|&&i| i != 64).count(), 8);
-    assert_eq!(corner[13], 0);
-    // token (1, 2, 3): offset (+1, -1, 0) is token (2, 1, 3); (.., .., +1) is outside
-    let tk = (4 + 2) * 4 + 3;
-    let row = &idx[tk * 27..][..27];
-    assert_eq!(row[(2 * 3) * 3 + 1], ((2 * 4 + 1) * 4 + 3) as u32);
-    assert_eq!(row[(1 * 3 + 1) * 3 + 2], 64);
-    let cfg = ModelConfig { token_conv: 4, local_head: true, ..ModelConfig::tiny() };
-    let map = VarMap::new();
-    let m = PerceiverIO::new(&cfg, false, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
-    let (v, p, l, t) = batch(&cfg, 2, &dev);
-    let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
-    let loss_of = |m: &PerceiverIO| {
-        let parts = q_loss_parts(&m.forward_at(&v, &p, &l, None, Some(&t.voxel)).unwrap(), &t).unwrap();
-        (&parts[0] + &parts[1]).unwrap()
-    };
-    let keep = |n: &str| n.starts_with("conv.") || n == "patch.weight";
-    let checked = check_grads(&map, &|| loss_of(&m), &keep, 4, false);
-    assert!(checked >= 20, "{checked} entries checked");
-}
-
 /// `local_head`: the pooled heads read the token of the given voxel (the same outputs for two
 /// voxels of one token, others for a voxel of another token, the translation argmax's token
 /// without one), and the rotation loss's gradients through that gather are right (f64,

@@ -1,7 +1,9 @@
 //! Continual-learning methods behind one trait. The training loop asks a strategy what the model
 //! is (SEP or not), what a batch holds (replay or not), which variables train in a stage, and for
 //! any loss on top of PerAct's cross-entropy (given the frozen previous-stage teacher). Adding a
-//! method is one file here and one arm in [`for_method`].
+//! method today takes three places: its file here, a variant of `config::setting::Method` (with
+//! its name in `Method::ALL`'s order and, if it has keys, a config table beside `[lwf]`), and
+//! its arm in [`for_method`]; the report orders methods by `eval::report::method_rank`.
 
 pub mod er;
 pub mod finetune;

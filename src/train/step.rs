@@ -7,7 +7,7 @@ use super::data::{to_batch, SkillData};
 use super::lamb::Lamb;
 use crate::config::setting::{Routing, Schedule};
 use crate::lang::TextEncoder;
-use crate::model::perceiver::{q_loss_parts_soft, Group};
+use crate::model::perceiver::{q_loss_parts, Group};
 use crate::model::policy::Policy;
 use crate::model::sep::Codes;
 use crate::strategy::{LossInput, Strategy};
@@ -42,6 +42,14 @@ pub struct LogLine {
     pub lr: f64,
     pub grad_norm: f64,
     pub it_s: f64,
+}
+
+impl LogLine {
+    /// The line after iteration `iter` of stage `stage`.
+    pub fn of(stage: usize, iter: u64, p: LossTerms, lr: f64, grad_norm: f64, it_s: f64) -> LogLine {
+        let LossTerms { trans, rot, grip, coll, extra } = p;
+        LogLine { stage, iter, loss: p.total(), trans, rot, grip, coll, extra, lr, grad_norm, it_s }
+    }
 }
 
 /// The batch's mean loss by term: PerAct's four Q-function cross-entropies and the strategy's
@@ -173,7 +181,7 @@ fn part_grads(ctx: &PartCtx, part: Part) -> Result<BatchGrads> {
         let forward =
             |p: &Policy| p.model.forward_level(voxels, &batch.proprio, &batch.lang, codes.as_ref(), at, level);
         let out = forward(ctx.policy)?;
-        let parts = q_loss_parts_soft(&out, targets, cfg.trans_sigma)?;
+        let parts = q_loss_parts(&out, targets)?;
         let mut l = (((&parts[0] + &parts[1])? + (&parts[2] + &parts[3])?)? * share)?;
         for (v, t) in [&mut terms.trans, &mut terms.rot, &mut terms.grip, &mut terms.coll].into_iter().zip(&parts) {
             *v += t.to_scalar::<f32>()? as f64 * share;
