@@ -295,22 +295,10 @@ impl Group<'_> {
 pub fn report_figures(runs: &[Results], out: &Path) -> Result<Vec<std::path::PathBuf>> {
     use super::plots::{save, ComparisonFigure, Series, StagesFigure};
     let done: Vec<&Results> = runs.iter().filter(|r| r.finished()).collect();
-    let mut settings: Vec<String> = done.iter().map(|r| setting_label(r)).collect();
-    settings.sort();
-    settings.dedup();
-    let mut methods: Vec<String> = done.iter().map(|r| r.method.clone()).collect();
-    methods.sort_by_key(|m| method_rank(m));
-    methods.dedup();
+    let gs = Groups::of(&done);
     let mut written = Vec::new();
-    for s in &settings {
-        let groups: Vec<Group> = methods
-            .iter()
-            .filter_map(|m| {
-                let rs: Vec<&Results> =
-                    done.iter().copied().filter(|r| &setting_label(r) == s && &r.method == m).collect();
-                (!rs.is_empty()).then(|| Group { setting: s.clone(), method: m.clone(), runs: rs })
-            })
-            .collect();
+    for s in &gs.settings {
+        let groups: Vec<&Group> = gs.groups.iter().filter(|g| &g.setting == s).collect();
         let per_stage = |g: &Group, f: &dyn Fn(&Results, usize) -> Option<f64>| -> Series {
             let stages = g.runs.iter().map(|r| r.metrics.all_per_stage.len()).max().unwrap_or(0);
             let points = (0..stages)
