@@ -49,11 +49,12 @@ pub struct EvalArgs {
     pub threads: usize,
 }
 
-/// The policy of a checkpoint and the skill that opened each of its SEP slots (for oracle routing).
-fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>)> {
+/// The policy of a checkpoint, the skill that opened each of its SEP slots (for oracle routing)
+/// and its stage.
+fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>, usize)> {
     let (p, st) = checkpoint::open_policy(dir)?;
     let owners = serde_json::from_value(st.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
-    Ok((p, owners))
+    Ok((p, owners, st.stage))
 }
 
 pub fn run(a: EvalArgs) -> Result<i32> {
@@ -141,7 +142,7 @@ fn eval_checkpoint(
     cache: &Path,
     change: crate::experiment::PlanOverride,
 ) -> Result<i32> {
-    let (policy, owners) = load_checkpoint(dir)?;
+    let (policy, owners, stage) = load_checkpoint(dir)?;
     let setting = match dir.parent().and_then(|p| p.parent()) {
         Some(run) if run.join("setting.json").is_file() => Some(run_setting(run)?),
         _ => None,
@@ -157,31 +158,21 @@ fn eval_checkpoint(
     }
     .with(change);
     let enc = TextEncoder::load(cache, policy.cfg.lang_len)?;
-    let mut rows = Vec::new();
-    for sk in &skills {
-        let oracle = owners.iter().position(|o| o == sk);
-        let r = crate::eval::evaluate_skill(
-            &policy,
-            &enc,
-            sim,
-            sk,
-            plan.episodes,
-            plan.max_actions,
-            plan.threads,
-            plan.routing,
-            oracle,
-        )?;
+    // the same evaluation as training's
+    let rows = crate::experiment::results::evaluate_with(&policy, &enc, sim, &skills, plan, &owners, stage)?;
+    for r in &rows {
+        let sk = &r.skill;
         println!("{sk}: {:.1}% of {} episodes", r.success, r.episodes.len());
         if let Some(gdir) = &a.gif {
             std::fs::create_dir_all(gdir).with_context(|| format!("cannot create {}", gdir.display()))?;
             let spec = crate::sim::tasks::lookup(sk)?;
+            let oracle = owners.iter().position(|o| o == sk);
             let mut film = crate::eval::film::Film::new(sim);
             crate::eval::rollout(&policy, &enc, sim, spec, 0, plan.max_actions, plan.routing, oracle, Some(&mut film))?;
             let path = gdir.join(format!("{sk}.gif"));
             film.write_gif(&path)?;
             println!("  gif: {} ({} frames, test episode 0)", path.display(), film.frames.len());
         }
-        rows.push(r);
     }
     crate::util::write_atomic(&dir.join("eval.json"), &serde_json::to_vec_pretty(&rows)?)?;
     Ok(0)
