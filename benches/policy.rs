@@ -8,9 +8,10 @@
 //! `cpu_shipped_*` is the shipped preset (voxel skip, voxel convolution, local heads) on the
 //! synthetic grid, where every voxel is occupied (the sparse convolution's worst case);
 //! `cpu_shipped_scene_*` is the same on a real scene's grid; `cpu_shipped_scene_ssr_*` adds SSR's
-//! rendering loss at its `[ssr]` defaults (128 rays of one 64 x 64 ring view a sample, 32 samples
-//! a ray, the head of width 64 and 3 blocks): its time against `cpu_shipped_scene_*` is SSR's
-//! cost (the bar: at most +50%).
+//! loss at its `[ssr]` defaults (128 rays of one 64 x 64 ring view a sample, 32 samples a ray, the
+//! head of width 64 and 3 blocks, the teacher's 112-channel semantic targets, GNFactor's joint
+//! strategy): its time against `cpu_shipped_scene_*` is SSR's cost (the bar: at most +50%). The
+//! teacher's maps are cached before training, so their cost is not in a step.
 //!
 //! Also times one forward pass of the paper-size model (100^3, 2048 x 512 latents, depth 6).
 
@@ -43,6 +44,7 @@ fn train_step(c: &mut Criterion) {
         ("cpu_shipped_scene", &shipped, Some(&scene), false),
         ("cpu_shipped_scene_ssr", &shipped, Some(&scene), true),
     ];
+    let gnfactor = nbagent::strategy::gnfactor::GnFactor(nbagent::strategy::ssr::SsrOptions::default());
     for (name, cfg, grid, ssr) in cases {
         let mut policy = Policy::new(cfg, nbagent::model::perceiver::ModelKind::Plain, 0).expect("builds");
         if ssr {
@@ -77,7 +79,7 @@ fn train_step(c: &mut Criterion) {
                             samples,
                             None,
                             workers,
-                            &nbagent::strategy::joint::Joint,
+                            if ssr { &gnfactor } else { &nbagent::strategy::joint::Joint },
                             None,
                             0,
                         )
@@ -92,7 +94,8 @@ fn train_step(c: &mut Criterion) {
     g.finish();
 }
 
-/// `n` pixels of the shipped ring's middle view (seeded), with grey targets: SSR's work per sample.
+/// `n` pixels of the shipped ring's middle view (seeded), with grey colour targets and made-up
+/// semantic ones: SSR's work per sample.
 fn ring_pixels(n: usize) -> nbagent::train::data::RayPicks {
     use rand::Rng;
     let sim = nbagent::config::SimConfig::default_preset();
@@ -105,7 +108,8 @@ fn ring_pixels(n: usize) -> nbagent::train::data::RayPicks {
     let s = cam.intrinsics.width;
     let mut rng = nbagent::util::rng_for(0, "bench-ssr");
     let pixels = (0..n).map(|_| (rng.random_range(0..s) as u16, rng.random_range(0..s) as u16, [128u8; 3])).collect();
-    nbagent::train::data::RayPicks { view, pixels, jitter: 1 }
+    let sem = (0..n * nbagent::teacher::cache::CHANNELS).map(|i| (i % 7) as f32 * 0.1).collect();
+    nbagent::train::data::RayPicks { view, pixels, jitter: 1, sem }
 }
 
 /// The tabletop scene (table, gripper, 20 objects) as the front camera sees it, voxelised into

@@ -238,6 +238,14 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["sep", "--run", "runs/none", "--instructions", "big.csv"], "runs/none"),
         (&["sep", "--run", "runs/ok"], "--instructions"),
         (&["sep", "--figures", "afile"], "--figures afile"),
+        // teacher
+        (&["teacher", "--suite", "attic"], "attic"),
+        (&["teacher", "--suite", "kitchen", "--skills", "open_fridge"], "open_fridge"),
+        (&["teacher", "--suite", "kitchen", "--skills", "lamp_on"], "lamp_on"),
+        (&["teacher", "--suite", "kitchen", "--episodes", "0"], "--episodes 0"),
+        (&["teacher", "--suite", "kitchen", "--threads", "0"], "--threads 0"),
+        (&["teacher", "--suite", "kitchen", "--data", "nowhere"], "nowhere"),
+        (&["teacher", "--suite", "kitchen", "--data", "afile"], "--data afile"),
         // folder flags that name a file
         (&["train", "--setting", "tiny.toml", "--run", "afile"], "--run afile"),
         (&["train", "--setting", "tiny.toml", "--data", "afile/sub", "--run", "runs/new"], "afile"),

@@ -67,8 +67,32 @@ fn a_views_teacher_features_have_the_blocks_shape() {
     let rgb: Vec<u8> = (0..64 * 64 * 3).map(|i| (i * 7 % 251) as u8).collect();
     let f = nbagent::teacher::view_features(&net, &rgb, 64, 4).unwrap();
     assert_eq!(f.dims(), &[40, 16, 16]);
-    let map: Vec<Vec<Vec<f32>>> = f.to_vec3().unwrap();
-    assert_eq!(nbagent::teacher::feature_at(&map, 10, 20, 64).len(), 40);
+    let map: Vec<f32> = f.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(nbagent::teacher::feature_at(&map, (40, 16, 16), 10, 20, 64).len(), 40);
     assert!(nbagent::teacher::view_features(&net, &rgb[..100], 64, 4).is_err());
     assert!(nbagent::teacher::view_features(&net, &rgb, 64, 16).is_err());
+}
+
+/// The cached teacher's maps of several views at once (chunked through the network) are each
+/// view's own block map, 112 x 8 x 8 for a 64-pixel view.
+#[test]
+fn the_teachers_batched_maps_are_each_views_own() {
+    use nbagent::teacher::cache::{Teacher, BLOCK};
+    let cache = nbagent::lang::cache_dir(None);
+    let t = Teacher::load(&cache).unwrap();
+    assert_eq!(t.channels(), 112);
+    assert_eq!(Teacher::side(64), 8);
+    let n = 9; // more than one chunk of 7
+    let rgb: Vec<u8> = (0..n * 64 * 64 * 3).map(|i| ((i * 7 + i / 4096) % 251) as u8).collect();
+    let all = t.maps(&rgb, n, 64).unwrap();
+    let per = 112 * 8 * 8;
+    assert_eq!(all.len(), n * per);
+    let net = nbagent::teacher::efficientnet::Lite0::new(&nbagent::teacher::lite0_weights(&cache).unwrap()).unwrap();
+    for v in [0, 8] {
+        let one = nbagent::teacher::view_features(&net, &rgb[v * 64 * 64 * 3..(v + 1) * 64 * 64 * 3], 64, BLOCK).unwrap();
+        let one: Vec<f32> = one.flatten_all().unwrap().to_vec1().unwrap();
+        let worst = one.iter().zip(&all[v * per..(v + 1) * per]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-4, "view {v}: {worst}");
+    }
+    assert!(t.maps(&rgb[..100], n, 64).is_err());
 }

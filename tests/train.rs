@@ -383,10 +383,11 @@ fn clora_freezes_the_trunk_fills_its_anchors_and_resumes_to_the_same_bits() {
     }
 }
 
-/// NBAgent with `[ssr] enabled`: every logged iteration carries SSR's rendering loss, the NeRF
-/// head's weights (`nerf.*`) and the checkpoint's record of it are there and train in both stages,
-/// the old skills' rays are held to the previous stage's NeRF, and a run killed mid-stage resumes
-/// to the same bits.
+/// NBAgent with SSR (on by default, the teacher's semantic term included): every logged iteration
+/// carries SSR's loss and its semantic part, the teacher's maps are cached next to the episodes
+/// (and read, not rebuilt, by the next run), the NeRF head's weights (`nerf.*`, 112 semantic
+/// channels) and the checkpoint's record of it are there and train in both stages, and a run
+/// killed mid-stage resumes to the same bits. `teacher = "none"` logs no semantic term.
 #[test]
 fn an_ssr_run_renders_trains_its_nerf_and_resumes_to_the_same_bits() {
     let tmp = tempfile::tempdir().unwrap();
@@ -398,14 +399,23 @@ fn an_ssr_run_renders_trains_its_nerf_and_resumes_to_the_same_bits() {
     std::fs::write(&s, toml.replace("iterations = 3\n\n[sep]", "iterations = 4\n\n[sep]")).unwrap();
     let o = train(dir, &s, "straight", &["--no-eval"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(text(&o).contains("teacher: computed the feature maps of 2 episode(s) of pick_up_cup"), "{}", text(&o));
+    let cached = dir.join("data/kitchen/pick_up_cup/train/teacher/efficientnet-lite0-b10/ep_0000.safetensors");
+    assert!(cached.exists(), "no cache at {}", cached.display());
     let log = std::fs::read_to_string(dir.join("straight/train_log.jsonl")).unwrap();
     let lines: Vec<serde_json::Value> = log.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.len(), 7);
     assert!(lines.iter().all(|l| l["ssr"].as_f64().is_some_and(|x| x > 0.0)), "{log}");
+    // the semantic part is inside the SSR term
+    assert!(
+        lines.iter().all(|l| l["ssr_sem"].as_f64().is_some_and(|x| x > 0.0 && x < l["ssr"].as_f64().unwrap())),
+        "{log}"
+    );
     let ck = |stage: usize, it: usize| dir.join(format!("straight/checkpoints/stage{stage}-iter{it:07}"));
     let state: serde_json::Value =
         serde_json::from_slice(&std::fs::read(ck(1, 4).join("state.json")).unwrap()).unwrap();
     assert_eq!(state["ssr"]["samples"], 6, "{state}");
+    assert_eq!(state["ssr"]["semantic"], 112, "{state}");
     let w = |d: std::path::PathBuf| {
         candle_core::safetensors::load(d.join("model.safetensors"), &candle_core::Device::Cpu).unwrap()
     };
@@ -420,10 +430,18 @@ fn an_ssr_run_renders_trains_its_nerf_and_resumes_to_the_same_bits() {
     // stopped after 5 iterations: stage 1 at iteration 2, checkpointed there
     let o = train(dir, &s, "killed", &["--no-eval", "--stop-after", "5"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert!(!text(&o).contains("teacher: computed"), "the caches were current: {}", text(&o));
     let o = train(dir, &s, "killed", &["--no-eval", "--resume"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     let bytes = |r: &str| std::fs::read(dir.join(r).join("checkpoints/stage1-iter0000004/model.safetensors")).unwrap();
     assert_eq!(bytes("straight"), bytes("killed"), "resumed weights differ");
+    // the NeRF-only ablation: no semantic term, one unused semantic channel
+    let none = dir.join("none.toml");
+    std::fs::write(&none, std::fs::read_to_string(&s).unwrap() + "teacher = \"none\"\n").unwrap();
+    let o = train(dir, &none, "nerf-only", &["--no-eval"]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let log = std::fs::read_to_string(dir.join("nerf-only/train_log.jsonl")).unwrap();
+    assert!(log.lines().all(|l| l.contains("\"ssr\":") && !l.contains("ssr_sem")), "{log}");
     // the rendering figure from the trained head: three ring views, rasterised | rendered
     let ck = dir.join("straight/checkpoints/stage1-iter0000004");
     let args = ["render", "--skill", "pick_up_cup", "--front-only", "--out", "fig", "--nerf", ck.to_str().unwrap()];
@@ -432,6 +450,9 @@ fn an_ssr_run_renders_trains_its_nerf_and_resumes_to_the_same_bits() {
     for v in ["view00", "view10", "view20"] {
         let png = std::fs::read(dir.join(format!("fig/nerf_{v}.png"))).unwrap();
         assert_eq!(&png[1..4], b"PNG");
+        // four 64-pixel panels: recorded, rendered, the teacher's features, the rendered ones
+        let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
+        assert_eq!(width, 4 * 64, "{v}");
     }
     let o = nbagent(&["render", "--skill", "pick_up_cup", "--out", "fig2", "--nerf", "nowhere"], dir);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));

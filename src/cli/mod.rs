@@ -7,6 +7,7 @@ mod render;
 mod render_nerf;
 mod sep;
 mod sweep;
+mod teacher;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -38,6 +39,9 @@ pub enum Command {
     /// How SEP's skill bank routes language: instruction similarity within and across skills,
     /// the delta table, and where given instructions (e.g. paraphrases) go.
     Sep(sep::SepArgs),
+    /// SSR's semantic targets: compute (or find current) the teacher's feature maps of every
+    /// recorded NeRF view of a suite's training demos, cached next to the episodes.
+    Teacher(teacher::TeacherArgs),
 }
 
 /// Parse the process arguments, run, and return the exit code.
@@ -75,5 +79,6 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Metrics(a) => eval::metrics(a),
         Command::Report(a) => eval::report(a),
         Command::Sep(a) => sep::run(a),
+        Command::Teacher(a) => teacher::run(a),
     }
 }

@@ -35,6 +35,8 @@ pub struct Run<'a> {
     pub eval_seconds: f64,
     pub provenance: Vec<Provenance>,
     pub batcher: Batcher,
+    /// SSR's semantic teacher, loaded when an episode's cached maps must be computed.
+    pub teacher_net: Option<crate::teacher::cache::LazyTeacher>,
     /// The checkpoint whose optimiser state the first stage of this process loads.
     pub resumed_opt: Option<PathBuf>,
     /// Iterations trained by this process (for `stop_after`).
@@ -186,6 +188,10 @@ impl<'a> Run<'a> {
         };
         let mut batcher = Batcher::new(&cfg)?;
         batcher.ssr_rays = strategy.ssr().map_or(0, |s| s.rays);
+        let strategy_teacher = strategy
+            .ssr()
+            .filter(|s| s.has_teacher())
+            .map(|_| crate::teacher::cache::LazyTeacher::new(&opts.cache));
         let mut run = Run {
             setting,
             opts,
@@ -201,6 +207,7 @@ impl<'a> Run<'a> {
             eval_seconds: 0.0,
             provenance,
             batcher,
+            teacher_net: strategy_teacher,
             resumed_opt: None,
             done_this_process: 0,
             // a new run, or one killed before its first checkpoint: from zero, and so is its log

@@ -1,8 +1,9 @@
 //! GNFactor's joint upper bound (Ze et al., CoRL 2023; the paper's second reference row): joint
 //! training over every skill in one stage, PerAct's loss plus SSR's rendering loss from the
 //! policy's encoder features (`[ssr]`, always on for this method whatever `enabled` says).
-//! GNFactor's semantic target is Stable Diffusion's features; until a semantic teacher is built
-//! (docs/ssr.md) this is GNFactor's NeRF-only form, its RGB reconstruction alone.
+//! GNFactor's semantic target is Stable Diffusion's features; here it is the shipped teacher's
+//! (`[ssr] teacher`, EfficientNet-Lite0, docs/ssr.md), and `teacher = "none"` is GNFactor's
+//! NeRF-only form.
 
 use super::ssr::SsrOptions;
 use super::{Method, Strategy};

@@ -1,4 +1,4 @@
-//! NBAgent = SEP + SRD (+ replay), paper Eq. 15 without the SSR term (not in yet).
+//! NBAgent = SEP + SRD + SSR (+ replay), paper Eq. 14: `L_CE + L_SSR + lambda_2 L_SRD`.
 //!
 //! - SEP: the model has the skill bank, skill latents and skill LoRA (`model::sep`). In the first
 //!   stage everything trains; later stages train the slots their new skills are routed to
@@ -9,6 +9,10 @@
 //! - SRD (Eq. 10): `lambda_2 * 1/B_hat sum_{j in memory} KL(softmax(teacher_j / tau) ||
 //!   softmax(student_j / tau))`, the KL summed over the four heads (translation over all voxels,
 //!   the three rotation axes, gripper, collision), teacher = the previous stage's frozen policy.
+//! - SSR (Eq. 1-8, `[ssr]`, on by default; `strategy::ssr`, `train::ssr`): a NeRF head on the
+//!   policy's encoder features renders the recorded views' colour and the teacher's semantic
+//!   features, with the previous stage's NeRF distilled on old skills' rays; the head trains in
+//!   every stage. `[ssr] enabled = false` is the ablation without it (labelled `nbagent/no-ssr`).
 
 use super::kd::{check_weight_and_temperature, kl_heads};
 use super::{LossInput, Method, Strategy};
@@ -18,13 +22,14 @@ use candle_core::{Result, Tensor};
 
 pub const METHOD: Method = Method {
     name: "nbagent",
-    about: "NBAgent: SEP (skill bank, skill latents and LoRA) and SRD ([srd]) with replay; SSR not in yet",
+    about: "NBAgent: SEP (skill bank, skill latents and LoRA), SRD ([srd]) and SSR ([ssr]) with replay",
     options: &[
         ("srd", super::normalise::<SrdOptions>),
         ("sep", super::normalise::<SepOptions>),
         ("ssr", super::normalise::<super::ssr::SsrOptions>),
     ],
-    legacy: &[("sep", "trains = \"opened\"")],
+    // runs stored before a table existed trained without it: SEP's old slot rule, no SSR
+    legacy: &[("sep", "trains = \"opened\""), ("ssr", "enabled = false")],
     variant: |s| {
         let sep: SepOptions = super::options_of(s, "sep");
         let mut v = Vec::new();
@@ -36,8 +41,11 @@ pub const METHOD: Method = Method {
         if sep.delta != SepOptions::default().delta {
             v.push(format!("delta{}", sep.delta));
         }
-        if super::options_of::<super::ssr::SsrOptions>(s, "ssr").enabled {
-            v.push("ssr".to_string());
+        let ssr: super::ssr::SsrOptions = super::options_of(s, "ssr");
+        if !ssr.enabled {
+            v.push("no-ssr".to_string());
+        } else if !ssr.has_teacher() {
+            v.push("nerf-only".to_string());
         }
         (!v.is_empty()).then(|| v.join("-"))
     },

@@ -3,9 +3,9 @@
 //! `L_C` the squared colour error of each ray (summed over the channels, averaged over the batch's
 //! rays: the paper sums over rays, which only rescales) plus `alpha` times the squared distance to
 //! the previous stage's frozen NeRF on the rays of old skills' samples (Eq. 4's indicator).
-//!
-//! Not built yet: the vision foundation model's semantic target (`L_S`), so `teacher` is `"none"`
-//! only, the paper's NeRF-only ablation, and SSR is off by default until it is (docs/ssr.md).
+//! `L_S` is the squared distance of the rendered semantic feature to a 2-D vision foundation
+//! model's at the ray's pixel (`teacher`: EfficientNet-Lite0's cached maps, `teacher::cache`);
+//! `teacher = "none"` is the paper's NeRF-only ablation ("Base"). docs/ssr.md.
 
 use crate::model::nerf::NerfConfig;
 
@@ -24,7 +24,7 @@ pub struct SsrOptions {
     pub alpha: f64,
     /// Eq. 7's weight of the semantic term.
     pub lambda1: f64,
-    /// The semantic teacher: `"none"` (the NeRF-only ablation).
+    /// The semantic teacher: `"efficientnet-lite0"` or `"none"` (the NeRF-only ablation).
     pub teacher: String,
     /// The head's width and ResNet-FC blocks (GNFactor: 512 and 5), blocks the feature enters.
     pub width: usize,
@@ -35,13 +35,13 @@ pub struct SsrOptions {
 impl Default for SsrOptions {
     fn default() -> Self {
         SsrOptions {
-            enabled: false,
+            enabled: true,
             rays: 128,
             views: 7,
             samples: 32,
             alpha: 0.1,
             lambda1: 0.1,
-            teacher: "none".into(),
+            teacher: crate::teacher::cache::NAME.into(),
             width: 64,
             blocks: 3,
             combine: 2,
@@ -50,8 +50,13 @@ impl Default for SsrOptions {
 }
 
 impl SsrOptions {
-    /// The head's sizes (pixelNeRF's encoding: 6 octaves from 1.5; one semantic channel stands
-    /// in while there is no teacher).
+    /// Whether `L_S` is on (a teacher other than `"none"`).
+    pub fn has_teacher(&self) -> bool {
+        self.teacher != "none"
+    }
+
+    /// The head's sizes (pixelNeRF's encoding: 6 octaves from 1.5; the semantic output is the
+    /// teacher's channels, one unused channel without a teacher).
     pub fn nerf(&self) -> NerfConfig {
         NerfConfig {
             width: self.width,
@@ -59,7 +64,7 @@ impl SsrOptions {
             combine: self.combine,
             freqs: 6,
             freq_factor: 1.5,
-            semantic: 1,
+            semantic: if self.has_teacher() { crate::teacher::cache::CHANNELS } else { 1 },
             samples: self.samples,
         }
     }
@@ -85,11 +90,11 @@ impl super::Options for SsrOptions {
                 return Err((k.into(), v.to_string(), "a weight in [0, 100]".into()));
             }
         }
-        if self.teacher != "none" {
+        if self.teacher != "none" && self.teacher != crate::teacher::cache::NAME {
             return Err((
                 "teacher".into(),
                 format!("{:?}", self.teacher),
-                "\"none\" (no vision foundation model is built yet)".into(),
+                format!("\"{}\" or \"none\" (the NeRF-only ablation)", crate::teacher::cache::NAME),
             ));
         }
         Ok(())

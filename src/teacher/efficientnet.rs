@@ -7,8 +7,9 @@
 //! (3, 2), (3, 1), (4, 2), (1, 1); the kernel sizes, expansions and widths are read from the
 //! weights' shapes. Convolutions use TensorFlow's "same" padding (the weights come from the TF
 //! release, and the PyTorch port pads statically the same way: at stride 2 on an even side, one
-//! row and column after, none before). Batch norm is folded into a per-channel scale and shift
-//! with eps 1e-3 (the TF models'). Assumed, not checked against the original code: the input
+//! row and column after, none before). Batch norm (eps 1e-3, the TF models') is folded into the
+//! weights (its scale, per output channel) and a bias (its shift); a pointwise convolution runs as
+//! a matmul over the pixels. Assumed, not checked against the original code: the input
 //! normalisation `(x - 0.5) / 0.5` for RGB in [0, 1] (the Lite models' `(x - 127) / 128`).
 
 use anyhow::{bail, Context, Result};
@@ -20,11 +21,11 @@ const BN_EPS: f64 = 1e-3;
 const STRIDE2: [usize; 4] = [1, 3, 5, 11];
 const BLOCKS: usize = 16;
 
-/// A convolution with its batch norm folded in.
+/// A convolution with its batch norm folded in: the norm's scale into the weight (per output
+/// channel), its shift as the bias.
 #[derive(Debug, Clone)]
 struct ConvBn {
     weight: Tensor,
-    scale: Tensor,
     shift: Tensor,
     stride: usize,
     groups: usize,
@@ -41,26 +42,36 @@ impl ConvBn {
         let scale = (gamma / (var + BN_EPS)?.sqrt()?)?;
         let shift = (beta - (&mean * &scale)?)?;
         let groups = if depthwise { weight.dim(0)? } else { 1 };
-        Ok(ConvBn { weight, scale, shift, stride, groups })
+        let o = weight.dim(0)?;
+        let weight = weight.broadcast_mul(&scale.reshape((o, 1, 1, 1))?)?;
+        Ok(ConvBn { weight, shift, stride, groups })
     }
 
     /// `[b, c, h, w]` -> convolution with TF "same" padding, then the folded batch norm.
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let k = self.weight.dim(3)?;
+        let c = self.shift.dim(0)?;
+        if k == 1 && self.stride == 1 && self.groups == 1 {
+            // a pointwise convolution is a matmul over the pixels: [o, i] x [b, i, h w]
+            let (b, i, h, w) = x.dims4()?;
+            let y = self.weight.reshape((1, c, i))?.broadcast_matmul(&x.reshape((b, i, h * w))?)?;
+            return Ok(y.broadcast_add(&self.shift.reshape((1, c, 1))?)?.reshape((b, c, h, w))?);
+        }
         let mut x = x.clone();
         for dim in [2, 3] {
             let n = x.dim(dim)?;
             let out = n.div_ceil(self.stride);
             let total = ((out - 1) * self.stride + k).saturating_sub(n);
-            x = x.pad_with_zeros(dim, total / 2, total - total / 2)?;
+            if total > 0 {
+                x = x.pad_with_zeros(dim, total / 2, total - total / 2)?;
+            }
         }
         let y = if self.groups > 1 {
             depthwise(&x, &self.weight, self.stride)?
         } else {
             x.conv2d(&self.weight, 0, self.stride, 1, 1)?
         };
-        let c = self.scale.dim(0)?;
-        Ok(y.broadcast_mul(&self.scale.reshape((1, c, 1, 1))?)?.broadcast_add(&self.shift.reshape((1, c, 1, 1))?)?)
+        Ok(y.broadcast_add(&self.shift.reshape((1, c, 1, 1))?)?)
     }
 }
 
@@ -78,16 +89,24 @@ fn depthwise(x: &Tensor, weight: &Tensor, stride: usize) -> Result<Tensor> {
         let ch = plane % c;
         let img = &xs[plane * h * w..(plane + 1) * h * w];
         let f = &ws[ch * k * k..(ch + 1) * k * k];
+        // an output row accumulates each tap times a slice of an input row (contiguous at
+        // stride 1, so the inner loop vectorises), taps in the same order as a per-pixel sum
         for r in 0..oh {
-            for q in 0..ow {
-                let mut acc = 0f32;
-                for dr in 0..k {
-                    let row = &img[(r * stride + dr) * w + q * stride..];
-                    for dq in 0..k {
-                        acc += f[dr * k + dq] * row[dq];
+            let orow = &mut o[r * ow..(r + 1) * ow];
+            for dr in 0..k {
+                let irow = &img[(r * stride + dr) * w..(r * stride + dr + 1) * w];
+                for dq in 0..k {
+                    let fv = f[dr * k + dq];
+                    if stride == 1 {
+                        for (a, &x) in orow.iter_mut().zip(&irow[dq..dq + ow]) {
+                            *a += fv * x;
+                        }
+                    } else {
+                        for (q, a) in orow.iter_mut().enumerate() {
+                            *a += fv * irow[q * stride + dq];
+                        }
                     }
                 }
-                o[r * ow + q] = acc;
             }
         }
     }
@@ -146,9 +165,22 @@ impl Lite0 {
 
     /// RGB `[b, 3, h, w]` in [0, 1] -> the output of every block (`[b, c_i, h_i, w_i]`, 16 maps).
     pub fn blocks(&self, rgb: &Tensor) -> Result<Vec<Tensor>> {
+        self.blocks_to(rgb, self.blocks.len() - 1)
+    }
+
+    /// The output of block `last` (0-based) alone, the later blocks not run.
+    pub fn block(&self, rgb: &Tensor, last: usize) -> Result<Tensor> {
+        self.blocks_to(rgb, last)?.pop().context("no blocks")
+    }
+
+    /// The outputs of blocks `0..=last`.
+    fn blocks_to(&self, rgb: &Tensor, last: usize) -> Result<Vec<Tensor>> {
+        if last >= self.blocks.len() {
+            bail!("block {last} of a network of {} blocks", self.blocks.len());
+        }
         let mut x = relu6(&self.stem.forward(&((rgb - 0.5)? / 0.5)?)?)?;
-        let mut out = Vec::with_capacity(self.blocks.len());
-        for b in &self.blocks {
+        let mut out = Vec::with_capacity(last + 1);
+        for b in &self.blocks[..=last] {
             let mut h = x.clone();
             if let Some(e) = &b.expand {
                 h = relu6(&e.forward(&h)?)?;
@@ -226,6 +258,35 @@ mod tests {
                 }
                 let want = s * scale + shift;
                 assert!((y[c * 4 + i] - want).abs() < 1e-3, "channel {c} ({r}, {q}): {} vs {want}", y[c * 4 + i]);
+            }
+        }
+    }
+
+    /// A pointwise (1 x 1) convolution, which runs as a matmul, against a hand computation with
+    /// the folded norm: out[o] = (sum_i w[o, i] x[i] - mean) * gamma / sqrt(var + eps) + beta.
+    #[test]
+    fn pointwise_convolution_by_hand() {
+        let dev = Device::Cpu;
+        let mut w = BTreeMap::new();
+        let k = [1.0f32, -2.0, 0.5, 3.0, 0.0, 1.0]; // [o = 2, i = 3]
+        w.insert("c.weight".to_string(), Tensor::from_vec(k.to_vec(), (2, 3, 1, 1), &dev).unwrap());
+        w.insert("b.weight".into(), Tensor::new(&[2.0f32, 1.0], &dev).unwrap());
+        w.insert("b.bias".into(), Tensor::new(&[0.5f32, -1.0], &dev).unwrap());
+        w.insert("b.running_mean".into(), Tensor::new(&[1.0f32, 0.0], &dev).unwrap());
+        w.insert("b.running_var".into(), Tensor::new(&[4.0f32 - 1e-3, 1.0 - 1e-3], &dev).unwrap());
+        let conv = ConvBn::new(&w, "c", "b", 1, false).unwrap();
+        let x: Vec<f32> = (0..2 * 3 * 2 * 2).map(|i| i as f32 * 0.5 - 2.0).collect();
+        let xt = Tensor::from_vec(x.clone(), (2, 3, 2, 2), &dev).unwrap();
+        let y: Vec<f32> = conv.forward(&xt).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let (gamma, beta, mean, sd) = ([2.0f32, 1.0], [0.5f32, -1.0], [1.0f32, 0.0], [2.0f32, 1.0]);
+        for b in 0..2 {
+            for o in 0..2 {
+                for p in 0..4 {
+                    let dot: f32 = (0..3).map(|i| k[o * 3 + i] * x[(b * 3 + i) * 4 + p]).sum();
+                    let want = (dot - mean[o]) * gamma[o] / sd[o] + beta[o];
+                    let got = y[(b * 2 + o) * 4 + p];
+                    assert!((got - want).abs() < 1e-4, "b {b} o {o} p {p}: {got} vs {want}");
+                }
             }
         }
     }

@@ -22,13 +22,15 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 /// One front-camera observation kept for training: depth and colour (points are made per batch),
-/// and with SSR the NeRF views' RGB at the same step (`[V, S, S, 3]`, empty without).
+/// and with SSR the NeRF views' RGB at the same step (`[V, S, S, 3]`, empty without) and, with
+/// SSR's teacher, their cached feature maps (`[V, c, h, w]`, `ViewRing::sem`; empty without).
 #[derive(Debug, Clone)]
 pub struct Obs {
     pub step: usize,
     pub depth: Vec<f32>,
     pub rgb: Vec<u8>,
     pub views: Vec<u8>,
+    pub sem: Vec<half::f16>,
 }
 
 /// The ring of NeRF views of an episode (kept with SSR): their side in pixels and cameras.
@@ -36,6 +38,8 @@ pub struct Obs {
 pub struct ViewRing {
     pub size: usize,
     pub views: Vec<crate::model::render::View>,
+    /// `(c, h, w)` of the teacher's maps when the observations hold them.
+    pub sem: Option<(usize, usize, usize)>,
 }
 
 /// Pixels of one view drawn for SSR's rays, in the sample's (augmented) frame.
@@ -46,6 +50,9 @@ pub struct RayPicks {
     pub pixels: Vec<(u16, u16, [u8; 3])>,
     /// Seed of the rays' stratified sample places.
     pub jitter: u64,
+    /// The teacher's feature at each pixel (`pixels.len() * c`, bilinear in the view's map;
+    /// empty without a teacher).
+    pub sem: Vec<f32>,
 }
 
 /// An episode reduced to what training reads.
@@ -65,12 +72,17 @@ pub struct TrainEpisode {
 impl TrainEpisode {
     /// The episode as training reads it; with `views`, its NeRF views at the observed steps too.
     pub fn from_episode(ep: &Episode, file: &Path) -> Result<TrainEpisode> {
-        Self::from_episode_with(ep, file, 0)
+        Self::from_episode_with(ep, file, 0, None)
     }
 
     /// [`TrainEpisode::from_episode`], keeping `views` of the NeRF views (evenly spaced over the
-    /// ring; 0: none).
-    pub fn from_episode_with(ep: &Episode, file: &Path, views: usize) -> Result<TrainEpisode> {
+    /// ring; 0: none) and, given the episode's teacher maps, those views' maps.
+    pub fn from_episode_with(
+        ep: &Episode,
+        file: &Path,
+        views: usize,
+        maps: Option<&crate::teacher::cache::EpisodeMaps>,
+    ) -> Result<TrainEpisode> {
         let f = &ep.frames;
         let k = f.intrinsics;
         let camera = Camera {
@@ -100,6 +112,17 @@ impl TrainEpisode {
             let Some(i) = f.steps.iter().position(|&s| s == step) else {
                 bail!("{}: no recorded frame at step {step}, which a training pair observes", file.display());
             };
+            let sem = match maps.filter(|_| views > 0) {
+                Some(m) => {
+                    let Some(mi) = m.steps.iter().position(|&s| s == step) else {
+                        bail!("{}: the teacher's cache has no maps of step {step}", file.display());
+                    };
+                    // the network's values over SSR's divisor
+                    let inv = 1.0 / crate::teacher::cache::SCALE;
+                    kept.iter().flat_map(|&j| m.map(mi, j)).map(|x| half::f16::from_f32(x.to_f32() * inv)).collect()
+                }
+                None => Vec::new(),
+            };
             obs.push(Obs {
                 step,
                 depth: f.depth[i * px..(i + 1) * px].to_vec(),
@@ -109,6 +132,7 @@ impl TrainEpisode {
                     .flat_map(|&j| &f.view_rgb[i * vpx + j * one..i * vpx + (j + 1) * one])
                     .copied()
                     .collect(),
+                sem,
             });
         }
         let ring = (views > 0).then(|| ViewRing {
@@ -117,6 +141,7 @@ impl TrainEpisode {
                 .iter()
                 .map(|&j| crate::model::render::View { k: f.view_intrinsics, c2w: f.view_extrinsics[j] })
                 .collect(),
+            sem: maps.map(|m| m.dims),
         });
         Ok(TrainEpisode {
             file: file.to_path_buf(),
@@ -181,15 +206,27 @@ pub fn episode_files(data: &Path, skill: &str, n: usize) -> Result<Vec<PathBuf>>
 /// out with a note on stderr, as RLBench's `get_demos` drops a failed attempt: the skill trains
 /// on the successful ones among its first `n`.
 pub fn load_skill(data: &Path, skill: &str, n: usize, threads: usize) -> Result<SkillData> {
-    load_skill_with(data, skill, n, threads, 0)
+    load_skill_with(data, skill, n, threads, 0, None)
 }
 
-/// [`load_skill`], keeping `views` of each frame's NeRF views (SSR; 0: none).
-pub fn load_skill_with(data: &Path, skill: &str, n: usize, threads: usize, views: usize) -> Result<SkillData> {
+/// [`load_skill`], keeping `views` of each frame's NeRF views (SSR; 0: none) and, with `teacher`,
+/// their feature maps from each episode's teacher cache (built where missing or stale, with a note
+/// on stderr: `teacher::cache`).
+pub fn load_skill_with(
+    data: &Path,
+    skill: &str,
+    n: usize,
+    threads: usize,
+    views: usize,
+    teacher: Option<&crate::teacher::cache::LazyTeacher>,
+) -> Result<SkillData> {
     let files = episode_files(data, skill, n)?;
+    let built = std::sync::atomic::AtomicUsize::new(0);
+    let started = std::time::Instant::now();
     let episodes = crate::util::parallel_map(files.len(), threads.max(1), &|i| -> Result<Option<TrainEpisode>> {
         let f = &files[i];
-        let ep = Episode::read(f)?;
+        let bytes = std::fs::read(f).with_context(|| format!("cannot read {}", f.display()))?;
+        let ep = Episode::from_bytes(&bytes, f)?;
         if ep.skill != skill {
             bail!("{}: an episode of {} in the folder of {skill}", f.display(), ep.skill);
         }
@@ -197,10 +234,28 @@ pub fn load_skill_with(data: &Path, skill: &str, n: usize, threads: usize, views
             eprintln!("note: {} is a failed demonstration (the expert missed); not trained on", f.display());
             return Ok(None);
         }
-        TrainEpisode::from_episode_with(&ep, f, views).map(Some)
+        let maps = match teacher.filter(|_| views > 0) {
+            Some(t) => {
+                let (m, origin) = crate::teacher::cache::episode_maps(t, f, &bytes, &ep)?;
+                if origin == crate::teacher::cache::Origin::Built {
+                    built.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                }
+                Some(m)
+            }
+            None => None,
+        };
+        TrainEpisode::from_episode_with(&ep, f, views, maps.as_ref()).map(Some)
     })
     .into_iter()
     .collect::<Result<Vec<_>>>()?;
+    let built = built.into_inner();
+    if built > 0 {
+        eprintln!(
+            "teacher: computed the feature maps of {built} episode(s) of {skill} in {:.1} s (cached under {})",
+            started.elapsed().as_secs_f64(),
+            crate::teacher::cache::cache_path(&files[0]).parent().map(|p| p.display().to_string()).unwrap_or_default()
+        );
+    }
     let episodes: Vec<TrainEpisode> = episodes.into_iter().flatten().collect();
     if episodes.is_empty() {
         bail!("{skill}: none of its first {n} training demonstrations succeeded");
@@ -318,14 +373,21 @@ fn pick_rays(rng: &mut ChaCha8Rng, ring: &ViewRing, o: &Obs, n: usize, frame: Op
         view.c2w = (a.to_mat4() * c2w).to_cols_array();
     }
     let img = &o.views[v * s * s * 3..(v + 1) * s * s * 3];
-    let pixels = (0..n)
+    let pixels: Vec<(u16, u16, [u8; 3])> = (0..n)
         .map(|_| {
             let (u, y) = (rng.random_range(0..s), rng.random_range(0..s));
             let i = (y * s + u) * 3;
             (u as u16, y as u16, [img[i], img[i + 1], img[i + 2]])
         })
         .collect();
-    RayPicks { view, pixels, jitter: rng.random() }
+    let sem = match ring.sem {
+        Some(d @ (c, h, w)) if !o.sem.is_empty() => {
+            let map = &o.sem[v * c * h * w..(v + 1) * c * h * w];
+            pixels.iter().flat_map(|&(u, y, _)| crate::teacher::feature_at(map, d, u as usize, y as usize, s)).collect()
+        }
+        _ => Vec::new(),
+    };
+    RayPicks { view, pixels, jitter: rng.random(), sem }
 }
 
 /// `b` synthetic training samples for speed measurements (`cargo bench --bench policy`,

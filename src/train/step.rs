@@ -42,6 +42,9 @@ pub struct LogLine {
     /// SSR's loss (absent from the line without SSR).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub ssr: f64,
+    /// Of which the semantic term, weighted (`lambda1 L_S`; absent without a teacher).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ssr_sem: f64,
     pub lr: f64,
     pub grad_norm: f64,
     pub it_s: f64,
@@ -50,8 +53,8 @@ pub struct LogLine {
 impl LogLine {
     /// The line after iteration `iter` of stage `stage`.
     pub fn of(stage: usize, iter: u64, p: LossTerms, lr: f64, grad_norm: f64, it_s: f64) -> LogLine {
-        let LossTerms { trans, rot, grip, coll, extra, ssr } = p;
-        LogLine { stage, iter, loss: p.total(), trans, rot, grip, coll, extra, ssr, lr, grad_norm, it_s }
+        let LossTerms { trans, rot, grip, coll, extra, ssr, ssr_sem } = p;
+        LogLine { stage, iter, loss: p.total(), trans, rot, grip, coll, extra, ssr, ssr_sem, lr, grad_norm, it_s }
     }
 }
 
@@ -68,8 +71,10 @@ pub struct LossTerms {
     pub grip: f64,
     pub coll: f64,
     pub extra: f64,
-    /// SSR's rendering loss.
+    /// SSR's rendering loss (`L_C + lambda1 L_S`).
     pub ssr: f64,
+    /// Its semantic part `lambda1 L_S`, already inside `ssr` (not summed again).
+    pub ssr_sem: f64,
 }
 
 impl LossTerms {
@@ -89,6 +94,7 @@ impl LossTerms {
         self.coll += o.coll;
         self.extra += o.extra;
         self.ssr += o.ssr;
+        self.ssr_sem += o.ssr_sem;
     }
 }
 
@@ -188,7 +194,7 @@ fn part_grads(ctx: &PartCtx, part: Part) -> Result<BatchGrads> {
     let q = q_loss(&out, &batch.targets)?;
     let mut loss = (q.total()? * share)?;
     let [trans, rot, grip, coll] = q.values()?.map(|v| v * share);
-    let mut terms = LossTerms { trans, rot, grip, coll, extra: 0.0, ssr: 0.0 };
+    let mut terms = LossTerms { trans, rot, grip, coll, extra: 0.0, ssr: 0.0, ssr_sem: 0.0 };
     // the teacher only where the strategy's loss will read it
     let t_out = match ctx.teacher {
         Some(t) if ctx.strategy.distils(&memory) => Some(forward(t)?),
@@ -206,12 +212,12 @@ fn part_grads(ctx: &PartCtx, part: Part) -> Result<BatchGrads> {
         terms.extra = e.to_scalar::<f32>()? as f64;
         loss = (loss + e)?;
     }
-    let alpha = ctx.strategy.ssr().map_or(0.0, |s| s.alpha);
+    let (alpha, lambda1) = ctx.strategy.ssr().map_or((0.0, 0.0), |s| (s.alpha, s.lambda1));
     let teacher = ctx.teacher.zip(t_out.as_ref());
-    if let Some(l) = super::ssr::color_loss(ctx.policy, &batch.samples, &out, teacher, alpha)? {
-        let l = (l * share)?;
-        terms.ssr = l.to_scalar::<f32>()? as f64;
-        loss = (loss + l)?;
+    if let Some(l) = super::ssr::ssr_loss(ctx.policy, &batch.samples, &out, teacher, alpha, lambda1)? {
+        terms.ssr = (l.color + l.semantic) * share;
+        terms.ssr_sem = l.semantic * share;
+        loss = (loss + (l.loss * share)?)?;
     }
     // a loss of the weights alone: each part adds its share, so the batch adds it once
     if let Some(w) = ctx.strategy.weight_loss(&ctx.policy.map, ctx.stage)? {
