@@ -89,7 +89,8 @@ fn the_teachers_batched_maps_are_each_views_own() {
     assert_eq!(all.len(), n * per);
     let net = nbagent::teacher::efficientnet::Lite0::new(&nbagent::teacher::lite0_weights(&cache).unwrap()).unwrap();
     for v in [0, 8] {
-        let one = nbagent::teacher::view_features(&net, &rgb[v * 64 * 64 * 3..(v + 1) * 64 * 64 * 3], 64, BLOCK).unwrap();
+        let one =
+            nbagent::teacher::view_features(&net, &rgb[v * 64 * 64 * 3..(v + 1) * 64 * 64 * 3], 64, BLOCK).unwrap();
         let one: Vec<f32> = one.flatten_all().unwrap().to_vec1().unwrap();
         let worst = one.iter().zip(&all[v * per..(v + 1) * per]).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(worst < 1e-4, "view {v}: {worst}");

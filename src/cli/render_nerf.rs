@@ -164,8 +164,7 @@ pub fn run(
         if let Some(t) = teacher {
             // the teacher's map of the rasterised view, read at every pixel as training reads it
             let side = crate::teacher::cache::Teacher::side(s);
-            let map: Vec<f32> =
-                t.maps(&frame.rgb, 1, s)?.iter().map(|x| x / crate::teacher::cache::SCALE).collect();
+            let map: Vec<f32> = t.maps(&frame.rgb, 1, s)?.iter().map(|x| x / crate::teacher::cache::SCALE).collect();
             let dims = (t.channels(), side, side);
             let target: Vec<f32> =
                 pixels.iter().flat_map(|&(u, v)| crate::teacher::feature_at(&map, dims, u, v, s)).collect();
@@ -173,7 +172,9 @@ pub fn run(
             let range: Vec<(f32, f32)> = dirs
                 .iter()
                 .map(|v| {
-                    let p = target.chunks_exact(c).map(|r| r.iter().zip(&mean).zip(v).map(|((x, m), w)| (x - m) * w).sum::<f32>());
+                    let p = target
+                        .chunks_exact(c)
+                        .map(|r| r.iter().zip(&mean).zip(v).map(|((x, m), w)| (x - m) * w).sum::<f32>());
                     p.fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), x| (lo.min(x), hi.max(x)))
                 })
                 .collect();

@@ -49,10 +49,8 @@ pub fn run(a: TeacherArgs) -> Result<i32> {
     }
     crate::util::check_dir_flag("--data", &a.data)?;
     // every skill's files first, so that a missing one is reported before any work
-    let files: Vec<Vec<PathBuf>> = skills
-        .iter()
-        .map(|s| crate::train::data::episode_files(&a.data, s.name, a.episodes))
-        .collect::<Result<_>>()?;
+    let files: Vec<Vec<PathBuf>> =
+        skills.iter().map(|s| crate::train::data::episode_files(&a.data, s.name, a.episodes)).collect::<Result<_>>()?;
     let threads = a.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     crate::util::set_compute_threads(threads);
     let teacher = LazyTeacher::new(&crate::lang::cache_dir(a.cache_dir.as_deref()));

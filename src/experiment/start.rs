@@ -188,10 +188,8 @@ impl<'a> Run<'a> {
         };
         let mut batcher = Batcher::new(&cfg)?;
         batcher.ssr_rays = strategy.ssr().map_or(0, |s| s.rays);
-        let strategy_teacher = strategy
-            .ssr()
-            .filter(|s| s.has_teacher())
-            .map(|_| crate::teacher::cache::LazyTeacher::new(&opts.cache));
+        let strategy_teacher =
+            strategy.ssr().filter(|s| s.has_teacher()).map(|_| crate::teacher::cache::LazyTeacher::new(&opts.cache));
         let mut run = Run {
             setting,
             opts,

@@ -207,7 +207,8 @@ fn read(
     steps: Vec<usize>,
     views: usize,
 ) -> Result<Option<EpisodeMaps>> {
-    let corrupt = |why: String| anyhow::anyhow!("{}: not a teacher cache ({why}); delete it to rebuild", path.display());
+    let corrupt =
+        |why: String| anyhow::anyhow!("{}: not a teacher cache ({why}); delete it to rebuild", path.display());
     let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).map_err(|e| corrupt(e.to_string()))?;
     if meta.metadata().as_ref() != Some(want) {
         return Ok(None);
@@ -216,7 +217,11 @@ fn read(
     let t = st.tensor("features").map_err(|e| corrupt(e.to_string()))?;
     let shape = t.shape();
     if t.dtype() != safetensors::Dtype::F16 || shape.len() != 5 || shape[0] != steps.len() || shape[1] != views {
-        return Err(corrupt(format!("features {:?} {shape:?}, expected f16 [{}, {views}, c, h, w]", t.dtype(), steps.len())));
+        return Err(corrupt(format!(
+            "features {:?} {shape:?}, expected f16 [{}, {views}, c, h, w]",
+            t.dtype(),
+            steps.len()
+        )));
     }
     let data = t.data().chunks_exact(2).map(|b| f16::from_le_bytes([b[0], b[1]])).collect();
     Ok(Some(EpisodeMaps { steps, views, dims: (shape[2], shape[3], shape[4]), data }))

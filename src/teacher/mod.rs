@@ -55,7 +55,13 @@ pub fn view_features(net: &efficientnet::Lite0, rgb: &[u8], s: usize, block: usi
 /// A `[c, h, w]` feature map (row-major, `dims`) at the centre of pixel `(u, v)` of the `s x s`
 /// view it was computed from, bilinearly (map cells' values at their centres, clamped at the
 /// border): `[c]`.
-pub fn feature_at<T: Copy + Into<f32>>(map: &[T], dims: (usize, usize, usize), u: usize, v: usize, s: usize) -> Vec<f32> {
+pub fn feature_at<T: Copy + Into<f32>>(
+    map: &[T],
+    dims: (usize, usize, usize),
+    u: usize,
+    v: usize,
+    s: usize,
+) -> Vec<f32> {
     let (c, h, w) = dims;
     debug_assert_eq!(map.len(), c * h * w);
     let at = |p: usize, n: usize| (((p as f32 + 0.5) * n as f32 / s as f32) - 0.5).clamp(0.0, (n - 1) as f32);

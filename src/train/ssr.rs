@@ -47,7 +47,11 @@ pub fn ssr_loss(
         let mut rng = crate::util::rng_for(p.jitter, "ssr/jitter");
         let has_sem = !p.sem.is_empty();
         if has_sem && p.sem.len() != p.pixels.len() * channels {
-            anyhow::bail!("SSR: {} semantic targets for {} pixels of a {channels}-channel head", p.sem.len(), p.pixels.len());
+            anyhow::bail!(
+                "SSR: {} semantic targets for {} pixels of a {channels}-channel head",
+                p.sem.len(),
+                p.pixels.len()
+            );
         }
         for (k, &(u, v, rgb)) in p.pixels.iter().enumerate() {
             if rays.push(&p.view, (u as usize, v as usize), i, &bounds, Some(&mut rng)) {
