@@ -8,7 +8,7 @@
 //! `cpu_shipped_*` is the shipped preset (voxel skip, voxel convolution, local heads) on the
 //! synthetic grid, where every voxel is occupied (the sparse convolution's worst case);
 //! `cpu_shipped_scene_*` is the same on a real scene's grid; `cpu_shipped_scene_ssr_*` adds SSR's
-//! loss at its `[ssr]` defaults (128 rays of one 64 x 64 ring view a sample, 32 samples a ray, the
+//! loss at its `[ssr]` defaults (64 rays of one 64 x 64 ring view a sample, 24 samples a ray, the
 //! head of width 64 and 3 blocks, the teacher's 112-channel semantic targets, GNFactor's joint
 //! strategy): its time against `cpu_shipped_scene_*` is SSR's cost (the bar: at most +50%). The
 //! teacher's maps are cached before training, so their cost is not in a step.

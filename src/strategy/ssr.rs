@@ -36,9 +36,9 @@ impl Default for SsrOptions {
     fn default() -> Self {
         SsrOptions {
             enabled: true,
-            rays: 128,
+            rays: 64,
             views: 7,
-            samples: 32,
+            samples: 24,
             alpha: 0.1,
             lambda1: 0.1,
             teacher: crate::teacher::cache::NAME.into(),
