@@ -355,18 +355,18 @@ fn same_seed_gives_bit_identical_states_and_images() {
     assert_ne!(a.0, c.0, "another seed gives another scene");
 }
 
-/// Every Kitchen expert, quantised as a 32^3 voxel policy would act (voxel-centre targets at a
-/// random grid alignment, 5-degree rotation bins), still succeeds on at least 10 of 12 test seeds:
-/// the tasks leave more clearance than half a voxel (1.6 cm) wherever a target meets geometry.
-/// (Measured over 40 seeds with `diagnostics/quantised_experts.rs`: 85-100% per Kitchen skill.)
+/// Every expert of both suites, quantised as a 32^3 voxel policy would act (voxel-centre targets
+/// at a random grid alignment, 5-degree rotation bins), still succeeds on at least 10 of 12 test
+/// seeds: the tasks leave more clearance than half a voxel (1.6 cm) wherever a target meets
+/// geometry. (Measured over 40 seeds with `diagnostics/quantised_experts.rs`: 85-100% per skill,
+/// docs/simulator.md.)
 #[test]
-fn kitchen_experts_survive_32_cubed_quantisation() {
-    use nbagent::sim::tasks::{suite, Suite};
+fn every_expert_survives_32_cubed_quantisation() {
     use rand::{Rng, SeedableRng};
     let cfg = nbagent::config::SimConfig::default_preset();
     let voxel = 1.0 / 32.0;
     let mut report = Vec::new();
-    for spec in suite(Suite::Kitchen) {
+    for spec in nbagent::sim::tasks::ALL.iter() {
         let mut ok = 0;
         for e in 0..12u64 {
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(e);
@@ -376,6 +376,7 @@ fn kitchen_experts_survive_32_cubed_quantisation() {
         }
         report.push((spec.name, ok));
     }
+    assert_eq!(report.len(), 22);
     assert!(report.iter().all(|&(_, ok)| ok >= 10), "quantised expert successes of 12: {report:?}");
 }
 

@@ -41,6 +41,11 @@ pub enum DataError {
     Corrupt { path: PathBuf, reason: String },
     #[error("episode file {path} has format `{found}`, this build reads `{expected}`: re-run `nbagent demos`")]
     Version { path: PathBuf, found: String, expected: String },
+    #[error(
+        "episode file {path} was recorded in version {found} of {skill}'s scene, this build's is {expected}: re-run \
+         `nbagent demos --skills {skill}`"
+    )]
+    Scene { path: PathBuf, skill: String, found: u32, expected: u32 },
 }
 
 const HEADER_KEY: &str = "nbagent";
@@ -57,6 +62,24 @@ struct Header {
     instruction: String,
     success: bool,
     segmentation: Vec<String>,
+    /// The skill's scene version (`SkillSpec::scene`); absent (and not written) for version 1,
+    /// so the files of skills whose scene never changed keep their bytes.
+    #[serde(default = "scene_one", skip_serializing_if = "is_scene_one")]
+    scene: u32,
+}
+
+fn scene_one() -> u32 {
+    1
+}
+
+fn is_scene_one(v: &u32) -> bool {
+    *v == 1
+}
+
+/// The scene version this build's skill `name` records (1 for a name it does not know, which
+/// reading refuses elsewhere).
+fn scene_of(name: &str) -> u32 {
+    crate::sim::tasks::lookup(name).map_or(1, |s| s.scene)
 }
 
 /// Front-camera images at the recorded frames.
@@ -181,6 +204,7 @@ impl Episode {
             instruction: self.instruction.clone(),
             success: self.success,
             segmentation: self.segmentation.clone(),
+            scene: scene_of(&self.skill),
         };
         let mut meta = HashMap::new();
         meta.insert(HEADER_KEY.to_string(), serde_json::to_string(&header).unwrap_or_default());
@@ -205,6 +229,15 @@ impl Episode {
     pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Episode, DataError> {
         let r = Reader::new(bytes, path)?;
         let header = r.header(bytes)?;
+        let expected = scene_of(&header.skill);
+        if header.scene != expected {
+            return Err(DataError::Scene {
+                path: path.to_path_buf(),
+                skill: header.skill,
+                found: header.scene,
+                expected,
+            });
+        }
         let states = r.states()?;
         let n = states.len();
         let keyframes = r.steps("keyframes", "keyframe", n)?;
@@ -283,6 +316,38 @@ mod tests {
         let err = Episode::from_bytes(&bad, Path::new("old.safetensors")).unwrap_err();
         assert!(matches!(err, DataError::Version { .. }), "{err}");
         assert!(err.to_string().contains("nbagent-episode-9"), "{err}");
+    }
+
+    /// A skill whose scene changed (version 2) writes its version in the header and refuses an
+    /// episode without it (recorded in the old scene); a skill of version 1 writes none, so its
+    /// files keep the bytes they had before versions existed.
+    #[test]
+    fn an_episode_of_an_older_scene_is_refused() {
+        let mut ep = recorded();
+        ep.frames.steps.truncate(1);
+        let n = ep.frames.width * ep.frames.height;
+        ep.frames.rgb.truncate(3 * n);
+        ep.frames.depth.truncate(n);
+        ep.frames.seg.truncate(n);
+        let v = ep.frames.view_extrinsics.len() * ep.frames.view_size * ep.frames.view_size * 3;
+        ep.frames.view_rgb.truncate(v);
+        assert_eq!(crate::sim::tasks::lookup(&ep.skill).unwrap().scene, 1, "{}", ep.skill);
+        let bytes = ep.to_bytes().unwrap();
+        // the header is a JSON string inside the file's JSON metadata: its quotes are escaped
+        let key: &[u8] = b"\\\"scene\\\":";
+        assert!(!bytes.windows(key.len()).any(|w| w == key));
+        // the same episode as water_plants (version 2): written with its version, read back
+        ep.skill = "water_plants".into();
+        let bytes = ep.to_bytes().unwrap();
+        let at = bytes.windows(key.len()).position(|w| w == key).expect("the scene field in the header");
+        assert_eq!(bytes[at + key.len()], b'2');
+        assert_eq!(Episode::from_bytes(&bytes, Path::new("new.safetensors")).unwrap().skill, "water_plants");
+        // as recorded in the old scene (version 1): refused, naming what to do
+        let mut old = bytes.clone();
+        old[at + key.len()] = b'1';
+        let err = Episode::from_bytes(&old, Path::new("old.safetensors")).unwrap_err();
+        assert!(matches!(err, DataError::Scene { found: 1, expected: 2, .. }), "{err}");
+        assert!(err.to_string().contains("nbagent demos --skills water_plants"), "{err}");
     }
 
     #[test]

@@ -1,11 +1,12 @@
 //! hang_frame_on_hanger (Living Room 3): a picture frame stands in a holder; hang it on the
 //! hanger's peg. Success (RLBench): the frame's detector part inside the hanger's sensor and
-//! nothing grasped. Expert: grasp the frame's top edge, lift it out, bring its notch over the
-//! peg, lower it on, let go.
+//! nothing grasped. Expert: grasp the frame's top edge, lift it out, bring its wire over the
+//! peg's middle, lower it to just above the peg, let go.
 //!
-//! Difference from RLBench: the hanger is a narrow stand with a short peg rather than a wall
-//! hook, so the gripper's palm has room beside it; the frame hangs by a wire across its back
-//! (the `frame_detector`), which has to come to rest on the peg.
+//! Difference from RLBench: the hanger is a narrow stand with a 6 cm peg (a lip at its tip)
+//! rather than a wall hook, so the gripper's palm has room beside it; the frame hangs by a wire 5
+//! cm behind it on spacers (the `frame_detector`), which has to come to rest on the peg. Scene
+//! version 2 (docs/simulator.md).
 
 use super::common::{at, fixed_boxes, place_base, sample_apart, top_down, yaw_of};
 use super::Task;
@@ -26,15 +27,21 @@ const TEMPLATES: [&str; 4] = [
 const FW: f32 = 0.08;
 const FH: f32 = 0.06;
 const FT: f32 = 0.005;
-/// The wire: behind the plate (frame -x), 3 cm below the top, between two spacers.
-const WIRE_X: f32 = -0.014;
+/// The wire: 5 cm behind the plate's back (frame -x), 3 cm below the top, between two spacers.
+const WIRE_X: f32 = -(FT + 0.05);
 const WIRE_Z: f32 = FH - 0.03;
 const WIRE_HALF: f32 = 0.002;
-const SPACER_Y: f32 = 0.05;
-/// Peg height above the table and its reach from the pole's face (hanger frame +x): short
-/// enough that the plate hangs in front of its tip.
+const SPACER_Y: f32 = 0.03;
+/// Peg height above the table and its reach from the pole's face (hanger frame +x), with a lip
+/// at its tip. Sized for a 32^3 voxel policy (a voxel is 3.1 cm; its targets land up to half of
+/// one off): the wire is brought over the peg's middle, so half a voxel either way still lands it
+/// on the peg, and the plate 5 cm in front of the wire then still clears the peg's tip.
 const PEG_Z: f32 = 0.3;
-const PEG_REACH: f32 = 0.02;
+const PEG_REACH: f32 = 0.06;
+const LIP: [f32; 2] = [0.003, 0.006];
+/// The frame is let go this far above resting on the peg: more than half a voxel, so the release
+/// never presses the wire into the peg, and it drops onto it.
+const RELEASE: f32 = 0.018;
 const HOLDER_Z: f32 = 0.02;
 
 pub struct HangFrame {
@@ -53,6 +60,7 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
             ("foot", [0.05, 0.05, 0.008], [0.0, 0.0, 0.008]),
             ("pole", [0.01, 0.01, PEG_Z / 2.0 + 0.02], [0.0, 0.0, PEG_Z / 2.0 + 0.02]),
             ("peg", [PEG_REACH / 2.0, 0.004, 0.004], [0.01 + PEG_REACH / 2.0, 0.0, PEG_Z]),
+            ("lip", [LIP[0], 0.004, LIP[1]], [0.01 + PEG_REACH - LIP[0], 0.0, PEG_Z + 0.004 + LIP[1]]),
         ],
         [110, 110, 115],
     );
@@ -117,15 +125,14 @@ impl Task for HangFrame {
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let f = world.body_pose(self.frame);
         // hold the top edge outside the wire's span, fingers across the thickness (frame x)
-        let grip_local = Vector::new(0.0, -(SPACER_Y + 0.016), FH - 0.015);
+        let grip_local = Vector::new(0.0, -(SPACER_Y + 0.03), FH - 0.02);
         let grip = f.transform_point(grip_local);
         let rot = top_down(yaw_of(f.rotation) - std::f32::consts::FRAC_PI_2);
-        // at the hanger: the frame upright facing +x, its wire over the peg, 5 mm from the
-        // peg's tip. The gripper pose follows from how the frame sits in the hand (it may lean
-        // in its holder).
+        // at the hanger: the frame upright facing +x, its wire over the peg's middle. The gripper
+        // pose follows from how the frame sits in the hand (it may lean in its holder).
         let hold = Pose::from_parts(grip, rot).inv_mul(&f);
         let frame_at_peg = |lift: f32| {
-            let wire = at(&self.hanger, [0.01 + PEG_REACH - 0.005, 0.0, PEG_Z + 0.004 + WIRE_HALF + lift]);
+            let wire = at(&self.hanger, [0.01 + PEG_REACH / 2.0, 0.0, PEG_Z + 0.004 + WIRE_HALF + lift]);
             let origin = wire - self.hanger.rotation * Vector::new(WIRE_X, 0.0, WIRE_Z);
             Pose::from_parts(origin, self.hanger.rotation) * hold.inverse()
         };
@@ -136,8 +143,8 @@ impl Task for HangFrame {
             KeyframeAction::new(grip + lift, rot, false, false),
             // above the peg by more than the frame's height, then straight down over it
             key(frame_at_peg(0.05), false),
-            key(frame_at_peg(0.002), false),
-            key(frame_at_peg(0.002), true),
+            key(frame_at_peg(RELEASE), false),
+            key(frame_at_peg(RELEASE), true),
         ]
     }
 }

@@ -86,6 +86,9 @@ pub struct SkillSpec {
     /// The paper's average keyframe count over 20 training episodes.
     pub paper_keyframes: f32,
     pub build: BuildTask,
+    /// The version of the skill's scene and expert, recorded in its episodes: raised when they
+    /// change, so that episodes of the old scene are refused (those of other skills stay valid).
+    pub scene: u32,
 }
 
 /// Every skill, in suite order and the paper's ID order.
@@ -102,7 +105,7 @@ pub const ALL: &[SkillSpec] = &[
     skill("take_plate_off_colored_dish_rack", Suite::Kitchen, 10, 3, 6.3, take_plate::build),
     skill("close_door", Suite::LivingRoom, 1, 1, 4.8, close_door::build),
     skill("close_laptop_lid", Suite::LivingRoom, 2, 1, 6.0, close_laptop_lid::build),
-    skill("hang_frame_on_hanger", Suite::LivingRoom, 3, 1, 5.3, hang_frame::build),
+    rescened(skill("hang_frame_on_hanger", Suite::LivingRoom, 3, 1, 5.3, hang_frame::build)),
     skill("lamp_on", Suite::LivingRoom, 4, 1, 3.5, lamp_on::build),
     skill("open_drawer", Suite::LivingRoom, 5, 3, 4.8, open_drawer::build),
     skill("open_window", Suite::LivingRoom, 6, 1, 6.0, open_window::build),
@@ -110,8 +113,8 @@ pub const ALL: &[SkillSpec] = &[
     skill("put_item_in_drawer", Suite::LivingRoom, 8, 3, 14.3, put_item_in_drawer::build),
     skill("put_rubbish_in_bin", Suite::LivingRoom, 9, 1, 5.0, put_rubbish_in_bin::build),
     skill("sweep_to_dustpan_of_size", Suite::LivingRoom, 10, 2, 6.2, sweep_to_dustpan::build),
-    skill("take_usb_out_of_computer", Suite::LivingRoom, 11, 1, 3.3, take_usb_out::build),
-    skill("water_plants", Suite::LivingRoom, 12, 1, 6.3, water_plants::build),
+    rescened(skill("take_usb_out_of_computer", Suite::LivingRoom, 11, 1, 3.3, take_usb_out::build)),
+    rescened(skill("water_plants", Suite::LivingRoom, 12, 1, 6.3, water_plants::build)),
 ];
 
 const fn skill(
@@ -122,7 +125,12 @@ const fn skill(
     paper_keyframes: f32,
     build: BuildTask,
 ) -> SkillSpec {
-    SkillSpec { name, suite, id, variations, paper_keyframes, build }
+    SkillSpec { name, suite, id, variations, paper_keyframes, build, scene: 1 }
+}
+
+/// A skill whose scene changed since episode format 2: version 2 (docs/simulator.md).
+const fn rescened(s: SkillSpec) -> SkillSpec {
+    SkillSpec { scene: 2, ..s }
 }
 
 pub fn lookup(name: &str) -> Result<&'static SkillSpec, SceneError> {

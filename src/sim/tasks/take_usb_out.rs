@@ -1,6 +1,12 @@
 //! take_usb_out_of_computer (Living Room 11): a USB stick sits in a port on the front of a
 //! desktop computer; pull it out and let go. Success (RLBench): the stick out of the port's
 //! sensor and nothing grasped. Expert: grasp the stick, pull it along the port's axis, open.
+//!
+//! Sized for a 32^3 voxel policy (a voxel is 3.1 cm; its targets land up to half of one off): the
+//! stick's body outside the port is 10 x 2 x 3 cm and is held 6 cm from the case, so a grasp off
+//! by half a voxel on any axis still closes on it with the hand clear of the case; the plug goes
+//! 1.5 cm into a port with 4 mm of play each side, and the pull is 15 cm, so that a pull direction
+//! off by a voxel at its end drifts under 4 mm sideways while the plug is still in the port.
 
 use super::common::{fixed_boxes, place_base, top_down, yaw_of};
 use super::Task;
@@ -20,11 +26,14 @@ const TEMPLATES: [&str; 5] = [
 /// Tower half extents; the port's height and its opening (half width, half height).
 const TOWER: [f32; 3] = [0.1, 0.05, 0.14];
 const PORT_Z: f32 = 0.1;
-const PORT: [f32; 2] = [0.009, 0.004];
-/// Stick: half length (along x), half width, half thickness; 2 cm of it inside the port, 5 cm
-/// out (room for the wrist in front of the case).
-const STICK: [f32; 3] = [0.035, 0.008, 0.0035];
-const INSIDE: f32 = 0.02;
+const PORT: [f32; 2] = [0.01, 0.005];
+/// The plug: half length (along x), half width, half thickness; all of it inside the port.
+const PLUG: [f32; 3] = [0.0075, 0.006, 0.0035];
+/// The stick's body outside the port: half length, half width, half height (centred on the port).
+const BODY: [f32; 3] = [0.05, 0.01, 0.015];
+const PULL: f32 = 0.15;
+/// Where the expert holds the body: 6 cm from the case, 2 cm in from its outer end.
+const HOLD: f32 = 0.06;
 
 pub struct TakeUsbOut {
     base: Pose,
@@ -66,13 +75,26 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
         "computer/success",
         ColliderBuilder::cuboid(0.012, pw, ph).translation(Vector::new(front_x - 0.012, 0.0, PORT_Z)),
     );
-    let stick_pose =
-        base * Pose::from_translation(Vector::new(front_x - INSIDE + STICK[0], 0.0, PORT_Z - ph + STICK[2] + 0.0005));
+    // the stick's frame at the port's face: the plug behind it (-x), the body in front, the plug
+    // resting on the port's floor
+    let stick_pose = base * Pose::from_translation(Vector::new(front_x, 0.0, PORT_Z - ph + PLUG[2] + 0.0005));
     let usb = world.add_body(RigidBodyBuilder::dynamic().pose(stick_pose));
     world.add_part(
         usb,
+        "usb/plug",
+        ColliderBuilder::cuboid(PLUG[0], PLUG[1], PLUG[2])
+            .translation(Vector::new(-PLUG[0], 0.0, 0.0))
+            .density(800.0)
+            .friction(0.3),
+        [190, 190, 195],
+    );
+    world.add_part(
+        usb,
         "usb",
-        ColliderBuilder::cuboid(STICK[0], STICK[1] - 0.0005, STICK[2]).density(800.0).friction(0.3),
+        ColliderBuilder::cuboid(BODY[0], BODY[1], BODY[2])
+            .translation(Vector::new(BODY[0] + 0.001, 0.0, 0.0))
+            .density(200.0)
+            .friction(0.6),
         [30, 60, 160],
     );
     world.graspable.push(usb);
@@ -90,12 +112,11 @@ impl Task for TakeUsbOut {
 
     fn expert(&self, world: &World) -> Vec<KeyframeAction> {
         let u = world.body_pose(self.usb);
-        // hold the outer end of the stick from above, fingers across its width
-        let grip = u.transform_point(Vector::new(STICK[0] - 0.01, 0.0, 0.0));
+        // hold the body at its middle from above, fingers across its width
+        let grip = u.transform_point(Vector::new(HOLD, 0.0, 0.0));
         let rot = top_down(yaw_of(self.base.rotation));
-        let pull = self.base.rotation * Vector::new(0.08, 0.0, 0.0);
-        let z = grip.z + 0.002;
-        let p = Vector::new(grip.x, grip.y, z);
+        let pull = self.base.rotation * Vector::new(PULL, 0.0, 0.0);
+        let p = grip;
         vec![
             KeyframeAction::new(p, rot, false, false),
             KeyframeAction::new(p + pull, rot, false, true),

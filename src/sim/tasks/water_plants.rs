@@ -25,7 +25,10 @@ const CAN_R: f32 = 0.035;
 const CAN_H: f32 = 0.09;
 /// Spout head position in the can's frame (the spout leaves the body towards +x, rising).
 const HEAD: [f32; 3] = [0.12, 0.0, 0.1];
-const HANDLE_Z: f32 = CAN_H + 0.035;
+/// The handle bar's height and half length: high and long enough that a grasp off by half a
+/// 32^3 voxel (1.6 cm) still closes on the bar, with the fingers clear of its posts and the can.
+const HANDLE_Z: f32 = CAN_H + 0.045;
+const HANDLE_HALF: f32 = 0.04;
 const POT_HALF: f32 = 0.06;
 const POT_H: f32 = 0.08;
 const DROP: f32 = 0.0025;
@@ -114,14 +117,18 @@ pub fn build(world: &mut World, rng: &mut ChaCha8Rng, _variation: usize) -> Box<
     world.add_part(
         can,
         "waterer/handle",
-        ColliderBuilder::cuboid(0.008, 0.025, 0.006).translation(Vector::new(-0.005, 0.0, HANDLE_Z)),
+        ColliderBuilder::cuboid(0.008, HANDLE_HALF, 0.008).translation(Vector::new(-0.005, 0.0, HANDLE_Z)),
         [40, 40, 40],
     );
     for s in [-1.0f32, 1.0] {
         world.add_part(
             can,
             "waterer/handle_post",
-            ColliderBuilder::cuboid(0.006, 0.004, 0.02).translation(Vector::new(-0.005, s * 0.022, CAN_H + 0.015)),
+            ColliderBuilder::cuboid(0.006, 0.004, (HANDLE_Z - CAN_H) / 2.0).translation(Vector::new(
+                -0.005,
+                s * (HANDLE_HALF - 0.004),
+                CAN_H + (HANDLE_Z - CAN_H) / 2.0,
+            )),
             [40, 40, 40],
         );
     }
