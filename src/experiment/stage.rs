@@ -90,6 +90,23 @@ fn memory_data(mem: &ReplayMemory, cache: &BTreeMap<String, SkillData>) -> Vec<S
         .collect()
 }
 
+/// Free the observations of old skills' episodes that are not in the replay memory: nothing reads
+/// them again. The seeded random rule keeps choosing the same episodes from the same candidates,
+/// so each episode stays in the cache (its file, variation and seed, which the rule reads) with
+/// its observations, pairs and views dropped. (Herding re-selects from every episode's features
+/// each stage, so it keeps them all.) At the last stage of kitchen-5-1 this keeps 20 + 9 x 4 of
+/// the 200 episodes' data, not all of them.
+fn release_unremembered(cache: &mut BTreeMap<String, SkillData>, mem: &ReplayMemory) {
+    for (sk, kept) in &mem.skills {
+        let Some(data) = cache.get_mut(sk) else { continue };
+        for e in data.episodes.iter_mut().filter(|e| !kept.iter().any(|r| r.file == e.file)) {
+            e.obs = Vec::new();
+            e.pairs = Vec::new();
+            e.ring = None;
+        }
+    }
+}
+
 /// A prepared stage.
 pub struct Stage {
     /// The replay memory's episodes (empty without replay).
@@ -129,6 +146,9 @@ pub fn prepare(run: &mut Run, cache: &mut BTreeMap<String, SkillData>, m: usize)
     let memory = mem.as_ref().map(|mm| memory_data(mm, cache)).unwrap_or_default();
     if let Some(mm) = &mem {
         mm.save(&opts.run_dir.join("memory.json"))?;
+        if !run.strategy.herding() {
+            release_unremembered(cache, mm);
+        }
     }
     let teacher = teacher.filter(|_| run.strategy.teacher());
     if run.state.iteration == 0 && !run.state.stage_done {
