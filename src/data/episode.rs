@@ -296,8 +296,8 @@ mod tests {
         }
     }
 
-    #[test]
-    fn other_format_version_is_refused() {
+    /// A recorded episode cut to its first frame (a small file).
+    fn one_frame() -> Episode {
         let mut ep = recorded();
         ep.frames.steps.truncate(1);
         let n = ep.frames.width * ep.frames.height;
@@ -306,6 +306,12 @@ mod tests {
         ep.frames.seg.truncate(n);
         let v = ep.frames.view_extrinsics.len() * ep.frames.view_size * ep.frames.view_size * 3;
         ep.frames.view_rgb.truncate(v);
+        ep
+    }
+
+    #[test]
+    fn other_format_version_is_refused() {
+        let ep = one_frame();
         let bytes = ep.to_bytes().unwrap();
         // rewrite the version string in the header (same length keeps the header valid)
         let text = String::from_utf8_lossy(&bytes[..2000.min(bytes.len())]).into_owned();
@@ -323,14 +329,7 @@ mod tests {
     /// files keep the bytes they had before versions existed.
     #[test]
     fn an_episode_of_an_older_scene_is_refused() {
-        let mut ep = recorded();
-        ep.frames.steps.truncate(1);
-        let n = ep.frames.width * ep.frames.height;
-        ep.frames.rgb.truncate(3 * n);
-        ep.frames.depth.truncate(n);
-        ep.frames.seg.truncate(n);
-        let v = ep.frames.view_extrinsics.len() * ep.frames.view_size * ep.frames.view_size * 3;
-        ep.frames.view_rgb.truncate(v);
+        let mut ep = one_frame();
         assert_eq!(crate::sim::tasks::lookup(&ep.skill).unwrap().scene, 1, "{}", ep.skill);
         let bytes = ep.to_bytes().unwrap();
         // the header is a JSON string inside the file's JSON metadata: its quotes are escaped
