@@ -1,0 +1,70 @@
+//! How many of PerAct's discovered keyframes are rests (issue 28's first lever): each training
+//! seed's expert demonstration is recorded as `nbagent demos` records it (no views), and each
+//! discovered keyframe is compared with the one before it (the first with the scene's start): a
+//! **move** if the gripper's pose changed (more than 5 mm or 2 degrees), **gripper** if only the
+//! fingers' open state changed (a grasp or release in place), a **rest** if neither did (the
+//! executor paused, or the fingers finished moving). Also prints the expert's commanded actions
+//! and the paper's keyframe count.
+//!
+//!     cargo run --release --example keyframe_rests -- [kitchen|living_room] [episodes]
+use nbagent::config::SimConfig;
+use nbagent::data::record::record_expert;
+use nbagent::sim::tasks::{suite, Suite};
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let which = Suite::parse(args.get(1).map_or("kitchen", |s| s.as_str())).expect("suite: kitchen or living_room");
+    let n: u64 = args.get(2).map_or(20, |s| s.parse().expect("episodes: a number"));
+    let cfg = SimConfig::default_preset();
+    println!("| skill | episodes | expert actions | keyframes | moves | gripper only | rests | paper |");
+    println!("|---|---|---|---|---|---|---|---|");
+    let (mut all_k, mut all_r, mut all_e) = (0usize, 0usize, 0usize);
+    for spec in suite(which) {
+        let (mut keys, mut moves, mut grip, mut rests, mut actions, mut eps) = (0, 0, 0, 0, 0, 0usize);
+        for s in 0..n {
+            let v = s as usize % spec.variations;
+            let Ok((ep, result)) = record_expert(spec, &cfg, s, v, false) else { continue };
+            if !result.success {
+                continue;
+            }
+            eps += 1;
+            actions += spec.episode(&cfg, s, v).map(|e| e.expert_actions().len()).unwrap_or(0);
+            let mut prev = ep.states[0];
+            for &k in &ep.keyframes {
+                let cur = ep.states[k];
+                let moved = (cur.position - prev.position).length() > 0.005
+                    || cur.rotation.angle_between(prev.rotation) > 2f32.to_radians();
+                if moved {
+                    moves += 1;
+                } else if cur.gripper_open() != prev.gripper_open() {
+                    grip += 1;
+                } else {
+                    rests += 1;
+                }
+                keys += 1;
+                prev = cur;
+            }
+        }
+        let per = |x: usize| x as f64 / eps.max(1) as f64;
+        println!(
+            "| {} | {eps} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} | {:.1} |",
+            spec.name,
+            per(actions),
+            per(keys),
+            per(moves),
+            per(grip),
+            per(rests),
+            spec.paper_keyframes
+        );
+        all_k += keys;
+        all_r += rests;
+        all_e += eps;
+    }
+    println!(
+        "\n{} episodes: {:.2} keyframes an episode, {:.2} of them rests ({:.1}%)",
+        all_e,
+        all_k as f64 / all_e.max(1) as f64,
+        all_r as f64 / all_e.max(1) as f64,
+        100.0 * all_r as f64 / all_k.max(1) as f64
+    );
+}
