@@ -14,6 +14,13 @@
 //! teacher's maps are cached before training, so their cost is not in a step.
 //!
 //! Also times one forward pass of the paper-size model (100^3, 2048 x 512 latents, depth 6).
+//!
+//! On a GPU (a `--features cuda` build): criterion owns the command line, so the device comes
+//! from the environment, `NBAGENT_DEVICE=cuda[:N]` (and `NBAGENT_PRECISION=bf16` for bf16
+//! matmuls), as `--device` and `--precision` give it to `train` and `eval`. Then `device_step`
+//! times a training step (forward, backward, LAMB) of the shipped CPU preset at batch 4 and of
+//! the paper preset at batch 2 (the paper's batch, docs/gpu.md) on that
+//! device; without the variable it is skipped.
 
 mod common;
 
@@ -139,5 +146,42 @@ fn paper_forward(_c: &mut Criterion) {
     );
 }
 
-criterion_group!(benches, train_step, paper_forward);
+/// A training step on `NBAGENT_DEVICE` (skipped when unset or `cpu`): the shipped preset at batch
+/// 4 and the paper's at batch 2.
+fn device_step(c: &mut Criterion) {
+    let Ok(name) = std::env::var("NBAGENT_DEVICE") else { return };
+    let spec: nbagent::device::DeviceSpec = name.parse().expect("NBAGENT_DEVICE");
+    if spec == nbagent::device::DeviceSpec::Cpu {
+        return;
+    }
+    let precision: nbagent::device::Precision =
+        std::env::var("NBAGENT_PRECISION").unwrap_or_else(|_| "f32".into()).parse().expect("NBAGENT_PRECISION");
+    nbagent::device::select(spec, precision).expect("the device opens");
+    let mut g = c.benchmark_group("device_step");
+    g.sample_size(10);
+    for (preset, b) in [("cpu", 4usize), ("paper", 2)] {
+        let cfg = load_model(preset).expect("preset");
+        let policy = Policy::new(&cfg, nbagent::model::perceiver::ModelKind::Plain, 0).expect("builds");
+        let mut opt = Lamb::new(&policy.map, LambConfig::default(), &|_| true).expect("optimiser");
+        let batch = synthetic_samples(cfg.grid, cfg.lang_len, b);
+        eprintln!("{preset} on {name} ({precision:?}): {} parameters, batch {b}", policy.total_params());
+        g.bench_function(format!("{preset}_batch{b}_{name}_{precision:?}"), |bn| {
+            bn.iter_batched(
+                || batch.clone(),
+                |samples| {
+                    let (grads, _) =
+                        batch_grads(&policy, &opt, samples, None, 1, &nbagent::strategy::joint::Joint, None, 0)
+                            .expect("step");
+                    opt.step_with(&grads, 5e-4, 10.0).expect("lamb");
+                    // the step's kernels have run when its weights can be read back
+                    policy.vars()[0].1.as_tensor().sum_all().and_then(|s| s.to_scalar::<f32>()).expect("sync");
+                },
+                BatchSize::PerIteration,
+            )
+        });
+    }
+    g.finish();
+}
+
+criterion_group!(benches, train_step, paper_forward, device_step);
 criterion_main!(benches);

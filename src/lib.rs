@@ -12,6 +12,7 @@
 pub mod cli;
 pub mod config;
 pub mod data;
+pub mod device;
 pub mod eval;
 pub mod experiment;
 pub mod kernels;

@@ -15,6 +15,18 @@ pub struct Provenance {
     /// The widest kernels this process takes: "avx512", "avx2" or "scalar".
     pub simd: String,
     pub threads: usize,
+    /// The device the policy ran on (`--device`, with the precision when not f32), when not the
+    /// CPU; CPU runs write no field, so their files are those of before the GPU path.
+    #[serde(default = "cpu_device", skip_serializing_if = "is_cpu_device")]
+    pub device: String,
+}
+
+fn cpu_device() -> String {
+    "cpu".into()
+}
+
+fn is_cpu_device(d: &String) -> bool {
+    d == "cpu"
 }
 
 impl Provenance {
@@ -26,12 +38,13 @@ impl Provenance {
             cpu: cpu_model(),
             simd: simd_level().to_string(),
             threads,
+            device: crate::device::describe(),
         }
     }
 
     /// What must be equal for a continued run to give the bits of an uninterrupted one.
     pub fn same_bits(&self, other: &Provenance) -> bool {
-        self.simd == other.simd && self.threads == other.threads
+        self.simd == other.simd && self.threads == other.threads && self.device == other.device
     }
 
     pub fn describe(&self) -> String {

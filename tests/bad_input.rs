@@ -157,6 +157,13 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["train", "--setting", "tiny.toml", "--order", "7"], "order"),
         (&["train", "--setting", "tiny.toml", "--seed", "-3"], "'-3'"),
         (&["train", "--setting", "tiny.toml", "--bogus"], "--bogus"),
+        // train: device (a CPU-only build refuses cuda by the feature it lacks)
+        (&["train", "--setting", "tiny.toml", "--device", "gpu"], "device `gpu`: allowed cpu, cuda or cuda:N"),
+        (&["train", "--setting", "tiny.toml", "--device", "cuda:x"], "device `cuda:x`"),
+        (&["train", "--setting", "tiny.toml", "--precision", "fp16"], "precision `fp16`: allowed f32, bf16"),
+        (&["train", "--setting", "tiny.toml", "--precision", "bf16"], "precision `bf16`: only with a GPU"),
+        (&["train", "--setting", "tiny.toml", "--gpus", "0"], "--gpus 0"),
+        (&["eval", "--checkpoint", ckpt, "--device", "tpu"], "device `tpu`"),
         // train: keys
         (&["train", "--setting", "neg_lambda.toml"], "srd.lambda"),
         (&["train", "--setting", "nan_lambda.toml"], "srd.lambda"),

@@ -88,6 +88,27 @@ fn missing_config_file_is_named() {
     assert!(stderr(&o).contains("cannot read config file nope.toml"), "{}", stderr(&o));
 }
 
+/// A default (CPU-only) build names the cargo feature a GPU flag needs, exits 2 and writes nothing.
+#[test]
+fn a_cpu_build_refuses_gpu_flags_by_the_feature_they_need() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases: &[(&[&str], &str, bool)] = &[
+        (&["train", "--setting", "kitchen-joint", "--device", "cuda"], "`cuda` feature", cfg!(feature = "cuda")),
+        (&["eval", "--runs", "runs", "--device", "cuda:1"], "`cuda` feature", cfg!(feature = "cuda")),
+        (&["sweep", "--settings", "kitchen-joint", "--methods", "joint", "--seeds", "0", "--device", "cuda"], "`cuda` feature", cfg!(feature = "cuda")),
+        (&["train", "--setting", "kitchen-joint", "--gpus", "2"], "`nccl` feature", cfg!(feature = "nccl")),
+    ];
+    for (args, want, built) in cases {
+        if *built {
+            continue;
+        }
+        let o = nbagent(args, dir.path());
+        assert_eq!(o.status.code(), Some(2), "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(want), "{args:?}: {}", stderr(&o));
+    }
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "a refused command wrote files");
+}
+
 #[test]
 fn unknown_flag_is_a_usage_error() {
     let dir = tempfile::tempdir().unwrap();

@@ -24,6 +24,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("sim", 2),
     ("config", 1),
     ("lang", 1),
+    ("device", 1),
     ("util", 1),
 ];
 

@@ -16,6 +16,8 @@ use std::path::{Path, PathBuf};
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
+    #[command(flatten)]
+    pub dev: super::DeviceArgs,
     /// A run directory (`nbagent train --run`): re-evaluate every stage's final checkpoint.
     #[arg(long)]
     pub run: Option<PathBuf>,
@@ -59,6 +61,7 @@ fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>, usize)> {
 
 pub fn run(a: EvalArgs) -> Result<i32> {
     crate::util::check_threads(a.threads)?;
+    a.dev.apply()?;
     if let Some(d) = &a.gif {
         crate::util::check_dir_flag("--gif", d)?;
     }

@@ -3,6 +3,7 @@
 
 mod demos;
 mod eval;
+mod gpus;
 mod render;
 mod render_nerf;
 mod sep;
@@ -11,6 +12,34 @@ mod teacher;
 mod train;
 
 use clap::{Parser, Subcommand};
+
+/// `--device` and `--precision`, shared by `train`, `sweep` and `eval` (docs/gpu.md).
+#[derive(clap::Args, Debug, Clone)]
+pub struct DeviceArgs {
+    /// Where the policy runs: cpu, cuda or cuda:N (cuda needs a `--features cuda` build).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Matmul precision on a GPU: f32, or bf16 (bf16 products, f32 weights, gradients and LAMB).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
+}
+
+impl DeviceArgs {
+    /// `--device` parsed (exit 2 naming the value and what is allowed).
+    pub fn spec(&self) -> anyhow::Result<nbagent_device::DeviceSpec> {
+        self.device.parse().map_err(|e: String| anyhow::anyhow!("--{e}"))
+    }
+
+    /// Check both flags (exit 2 naming the value and what is allowed) and open the device.
+    pub fn apply(&self) -> anyhow::Result<()> {
+        let spec = self.spec()?;
+        let precision: nbagent_device::Precision =
+            self.precision.parse().map_err(|e: String| anyhow::anyhow!("--{e}"))?;
+        nbagent_device::select(spec, precision).map_err(|e| anyhow::anyhow!("--{e}"))
+    }
+}
+
+use crate::device as nbagent_device;
 
 #[derive(Parser, Debug)]
 #[command(name = "nbagent", version, about = "Never-ending behaviour cloning (NBAgent) on a rapier3d simulator")]

@@ -15,6 +15,8 @@ use std::time::Instant;
 
 #[derive(Args, Debug)]
 pub struct SweepArgs {
+    #[command(flatten)]
+    pub dev: super::DeviceArgs,
     /// Settings (built-in names or TOML files), comma-separated.
     #[arg(long, value_delimiter = ',', required = true)]
     pub settings: Vec<String>,
@@ -128,6 +130,7 @@ pub fn state_of(dir: &Path) -> State {
 /// every setting and flag is checked before any run starts.
 pub fn plan(a: &SweepArgs) -> Result<Vec<Planned>> {
     crate::util::check_threads(a.threads)?;
+    a.dev.apply()?;
     crate::util::check_dir_flag("--runs", &a.runs)?;
     crate::util::check_dir_flag("--data", &a.data)?;
     if let Some(d) = &a.results {
@@ -297,6 +300,7 @@ pub fn run(a: SweepArgs) -> Result<i32> {
                 label: label.clone(),
                 sim: sim.clone(),
                 evaluate: true,
+                ranks: crate::train::dist::Ranks::single(),
             };
             Ok(train(&p.setting, &opts)?.finished)
         };
@@ -350,6 +354,7 @@ mod tests {
 
     fn args(shard: Option<&str>) -> SweepArgs {
         SweepArgs {
+            dev: crate::cli::DeviceArgs { device: "cpu".into(), precision: "f32".into() },
             settings: vec!["kitchen-5-1".into()],
             methods: vec!["er".into(), "nbagent".into()],
             seeds: "0..3".into(),

@@ -8,6 +8,8 @@ use std::path::PathBuf;
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
+    #[command(flatten)]
+    pub dev: super::DeviceArgs,
     /// A built-in setting (kitchen-joint, living-joint) or a TOML file.
     #[arg(long)]
     pub setting: String,
@@ -54,6 +56,13 @@ pub struct TrainArgs {
     /// Stop after this many iterations as if killed (to test --resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
+    /// Data parallel over this many GPUs, one process each (ranks on cuda:0 .. cuda:N-1,
+    /// gradients all-reduced through NCCL); needs `--device cuda` and a `--features nccl` build.
+    #[arg(long, default_value_t = 1)]
+    pub gpus: usize,
+    /// This process's rank in a `--gpus` run (set by the launcher for the ranks it starts).
+    #[arg(long, hide = true)]
+    pub rank: Option<usize>,
 }
 
 /// The setting a `train` (or one run of a `sweep`) trains: the preset or file, then the flags
@@ -118,6 +127,13 @@ pub fn default_run_dir(root: &std::path::Path, setting: &Setting) -> PathBuf {
 
 pub fn run(a: TrainArgs) -> Result<i32> {
     crate::util::check_threads(a.threads)?;
+    let on_cuda = a.dev.spec()? != crate::device::DeviceSpec::Cpu;
+    crate::train::dist::Ranks::check_gpus(a.gpus, on_cuda)?;
+    match a.rank {
+        // a rank the launcher started: its own GPU
+        Some(r) => super::DeviceArgs { device: format!("cuda:{r}"), ..a.dev.clone() }.apply()?,
+        None => a.dev.apply()?,
+    }
     crate::util::check_dir_flag("--data", &a.data)?;
     if let Some(d) = &a.run {
         crate::util::check_dir_flag("--run", d)?;
@@ -132,22 +148,25 @@ pub fn run(a: TrainArgs) -> Result<i32> {
     if a.resume && !run_dir.join("setting.json").is_file() {
         anyhow::bail!("--resume: {} is not a run directory (no setting.json)", run_dir.display());
     }
-    if !a.no_record {
+    if !a.no_record && a.rank.is_none() {
         record_missing(&setting, &a.data, a.threads)?;
     }
+    let gpus = super::gpus::start(&a, &run_dir)?;
     let opts = RunOptions {
         data: a.data.clone(),
-        run_dir: run_dir.clone(),
+        run_dir: gpus.run_dir.clone(),
         cache: crate::lang::cache_dir(a.cache_dir.as_deref()),
         threads: a.threads,
         resume: a.resume,
         stop_after: a.stop_after,
-        progress: true,
+        progress: gpus.ranks.rank == 0,
         label: String::new(),
         sim,
-        evaluate: !a.no_eval,
+        evaluate: !a.no_eval && gpus.ranks.rank == 0,
+        ranks: gpus.ranks.clone(),
     };
     let summary = train(&setting, &opts)?;
+    gpus.wait()?;
     for s in &summary.stages {
         println!(
             "stage {}: {} skill(s), {} iterations in {:.1} s ({:.2} it/s), final loss {:.3}, {} of {} parameters trained",

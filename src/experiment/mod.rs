@@ -45,8 +45,11 @@ pub struct RunOptions {
     /// Printed before each progress line (a sweep's "run 2/6 kitchen-5-1 er seed 1").
     pub label: String,
     pub sim: SimConfig,
-    /// Closed-loop evaluation after every stage (off only for tests of the loop itself).
+    /// Closed-loop evaluation after every stage (off only for tests of the loop itself, and on
+    /// data-parallel ranks other than 0).
     pub evaluate: bool,
+    /// This process's place in a data-parallel run (`--gpus`); one process by default.
+    pub ranks: crate::train::dist::Ranks,
 }
 
 /// What a finished (or stopped) run reports.

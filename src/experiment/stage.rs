@@ -8,7 +8,7 @@ use crate::model::policy::Policy;
 use crate::train::checkpoint;
 use crate::train::data::{load_skill_with, SkillData, TrainEpisode};
 use crate::train::lamb::Lamb;
-use crate::train::step::{batch_grads, lr_at, open_slots, route_batch, train_routed_slots, LogLine, StageSummary};
+use crate::train::step::{batch_grads_ranked, lr_at, open_slots, route_batch, train_routed_slots, LogLine, StageSummary};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -69,7 +69,7 @@ fn episode_feature(policy: &Policy, ep: &TrainEpisode, enc: &crate::lang::TextEn
         let Some(pair) = ep.pairs.iter().find(|p| p.obs_step == o.step) else { continue };
         obs.push(observer.observe(&ep.points(o), &o.rgb, pair.open_amount, pair.t, lang.clone())?);
     }
-    let x = crate::model::input::ModelInput::stack(obs.iter(), &policy.cfg, &candle_core::Device::Cpu)?;
+    let x = crate::model::input::ModelInput::stack(obs.iter(), &policy.cfg, &policy.device)?;
     let out = policy.forward(&x, None, None)?;
     let pooled = out.features.ok_or_else(|| anyhow::anyhow!("a forward without features"))?.pooled;
     let norm = pooled.sqr()?.sum_keepdim(1)?.sqrt()?.clamp(1e-12, f64::INFINITY)?;
@@ -275,7 +275,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
             route_batch(&mut run.policy, setting.routing, &samples, &data, &mem_refs, &mut run.owners, m);
         let opt = &mut stage.opt;
         train_routed_slots(opt, &run.policy, &*run.strategy, m, &first)?;
-        let (grads, p) = batch_grads(
+        let (grads, p) = batch_grads_ranked(
             &run.policy,
             opt,
             samples,
@@ -284,6 +284,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
             &*run.strategy,
             stage.teacher.as_ref(),
             m,
+            &opts.ranks,
         )?;
         let lr = lr_at(t.lr, t.schedule, t.warmup, it, st.iterations);
         let grad_norm = opt.step_with(&grads, lr, t.clip_norm)?;

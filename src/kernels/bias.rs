@@ -68,5 +68,8 @@ impl CustomOp2 for BiasAdd {
 
 /// `x + b` broadcast over the last dimension.
 pub fn add_bias(x: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if super::composed::off_cpu(x) {
+        return super::composed::add_bias(x, b);
+    }
     x.contiguous()?.apply_op2(&b.contiguous()?, BiasAdd)
 }

@@ -239,6 +239,9 @@ impl CustomOp1 for Geglu {
 
 /// `a * gelu(g)` of the two halves of the last dimension (erf GELU, as torch's default).
 pub fn geglu(x: &Tensor) -> Result<Tensor> {
+    if super::composed::off_cpu(x) {
+        return super::composed::geglu(x);
+    }
     x.contiguous()?.apply_op1(Geglu { saved: saved_if_tracked(&[x]) })
 }
 

@@ -238,6 +238,9 @@ impl CustomOp3 for LayerNormOp {
 
 /// LayerNorm over the last dimension with weight and bias, with a backward for all three.
 pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    if super::composed::off_cpu(x) {
+        return super::composed::layer_norm(x, w, b, eps);
+    }
     x.contiguous()?.apply_op3(w, b, LayerNormOp { eps, saved: saved_if_tracked(&[x, w, b]) })
 }
 

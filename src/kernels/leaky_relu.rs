@@ -78,6 +78,9 @@ impl CustomOp1 for LeakyRelu {
 
 /// Leaky ReLU with negative slope `slope`, as `candle_nn::ops::leaky_relu` computes it.
 pub fn leaky_relu(x: &Tensor, slope: f64) -> Result<Tensor> {
+    if super::composed::off_cpu(x) {
+        return super::composed::leaky_relu(x, slope);
+    }
     x.contiguous()?.apply_op1(LeakyRelu { slope })
 }
 

@@ -10,6 +10,7 @@
 //! backward. Gradients are checked against finite differences in `model/layers.rs`.
 
 pub mod bias;
+pub mod composed;
 pub mod geglu;
 pub mod layer_norm;
 pub mod leaky_relu;

@@ -85,5 +85,8 @@ impl CustomOp2 for SoftmaxBwd {
 
 /// Softmax over the last dimension, with a backward.
 pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    if super::composed::off_cpu(x) {
+        return super::composed::softmax_last(x);
+    }
     x.contiguous()?.apply_op1(Softmax)
 }

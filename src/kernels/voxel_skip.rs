@@ -470,6 +470,9 @@ pub fn voxel_skip(x: &Tensor, wb: &Tensor, g: &Tensor, slope: f64) -> Result<Ten
 /// [`voxel_skip`] whose backward gives `x` a gradient in its channels from `dx_from` on only (zero
 /// before): `x` is the voxels' own channels (data) followed by trained features.
 pub fn voxel_skip_dx_from(x: &Tensor, wb: &Tensor, g: &Tensor, slope: f64, dx_from: usize) -> Result<Tensor> {
+    if super::composed::off_cpu(x) {
+        return super::composed::voxel_skip(x, wb, g, slope, dx_from);
+    }
     x.contiguous()?.apply_op3(&wb.contiguous()?, &g.contiguous()?, VoxelSkip { slope, dx_from })
 }
 

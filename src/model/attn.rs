@@ -453,12 +453,18 @@ impl CustomOp3 for CrossAttnBwd {
 /// Multi-head self-attention `[b, n, 3 h d] -> [b, n, h d]`: heads of `d` columns each of q, k
 /// and v in that order, scores scaled by `d^-1/2`.
 pub fn self_attention(qkv: &Tensor, heads: usize, d: usize) -> Result<Tensor> {
+    if crate::kernels::composed::off_cpu(qkv) {
+        return crate::kernels::composed::self_attention(qkv, heads, d);
+    }
     let saved = Arc::new(Mutex::new(None));
     qkv.contiguous()?.apply_op1(SelfAttn { heads, d, scale: (d as f64).powf(-0.5), saved })
 }
 
 /// Multi-head attention of `q [b, n, h d]` over `kv [b, m, 2 h d]` (k then v) -> `[b, n, h d]`.
 pub fn cross_attention(q: &Tensor, kv: &Tensor, heads: usize, d: usize) -> Result<Tensor> {
+    if crate::kernels::composed::off_cpu(q) {
+        return crate::kernels::composed::cross_attention(q, kv, heads, d);
+    }
     let saved = Arc::new(Mutex::new(None));
     q.contiguous()?.apply_op2(&kv.contiguous()?, CrossAttn { heads, d, scale: (d as f64).powf(-0.5), saved })
 }

@@ -17,7 +17,7 @@ pub const FOURIER_BANDS: usize = 4;
 pub fn patchify(voxels: &Tensor, p: usize) -> Result<Tensor> {
     let (b, f, n, _, _) = voxels.dims5()?;
     let q = n / p;
-    if voxels.track_op() || voxels.dtype() != candle_core::DType::F32 {
+    if voxels.track_op() || voxels.dtype() != candle_core::DType::F32 || !voxels.device().is_cpu() {
         return voxels
             .reshape(vec![b, f, q, p, q, p, q, p])?
             .permute(vec![0, 2, 4, 6, 3, 5, 7, 1])?

@@ -48,7 +48,7 @@ impl Module for Linear {
         let dims = x.dims().to_vec();
         let k = *dims.last().ok_or_else(|| candle_core::Error::Msg("linear of a scalar".into()))?;
         let rows = x.elem_count() / k.max(1);
-        let y = x.contiguous()?.reshape((rows, k))?.matmul(&self.weight.t()?)?;
+        let y = crate::device::matmul(&x.contiguous()?.reshape((rows, k))?, &self.weight.t()?)?;
         let y = match &self.bias {
             Some(b) => crate::kernels::add_bias(&y, b)?,
             None => y,

@@ -25,25 +25,33 @@ pub struct Policy {
     pub bank: Option<SkillBank>,
     /// SSR's NeRF head (`nerf.*`), when the run renders.
     pub ssr: Option<super::ssr::Ssr>,
+    /// Where its weights live (`--device`); inputs are stacked there.
+    pub device: Device,
 }
 
 /// SEP's cosine threshold (paper: delta = 0.8).
 pub const DELTA: f32 = 0.8;
 
 impl Policy {
+    /// A policy of `cfg` seeded by `seed`, on the process's device (`crate::device::current`).
     pub fn new(cfg: &ModelConfig, kind: ModelKind, seed: u64) -> candle_core::Result<Policy> {
+        Policy::new_on(cfg, kind, seed, &crate::device::current())
+    }
+
+    /// [`Policy::new`] with its weights on `dev` (the same values on every device: they are drawn
+    /// on the host from the seed and the names, then moved).
+    pub fn new_on(cfg: &ModelConfig, kind: ModelKind, seed: u64, dev: &Device) -> candle_core::Result<Policy> {
         let map = VarMap::new();
-        let dev = Device::Cpu;
-        let model = PerceiverIO::new(cfg, kind, seeded_builder(&map, seed, DType::F32, &dev))?;
+        let model = PerceiverIO::new(cfg, kind, seeded_builder(&map, seed, DType::F32, dev))?;
         let bank = (kind == ModelKind::Sep).then(|| SkillBank::new(cfg.bank_slots, cfg.lang_dim, DELTA));
-        Ok(Policy { cfg: cfg.clone(), map, model, kind, bank, ssr: None })
+        Ok(Policy { cfg: cfg.clone(), map, model, kind, bank, ssr: None, device: dev.clone() })
     }
 
     /// Add SSR's NeRF head of `nerf`'s sizes (its weights seeded by `seed` and their names, as
     /// every other weight), over the RLBench workspace the voxel grid covers.
     pub fn with_ssr(mut self, nerf: super::nerf::NerfConfig, seed: u64) -> anyhow::Result<Policy> {
         let bounds = GridSpec::rlbench(self.cfg.grid)?.bounds;
-        let vb = seeded_builder(&self.map, seed, DType::F32, &Device::Cpu);
+        let vb = seeded_builder(&self.map, seed, DType::F32, &self.device);
         self.ssr = Some(super::ssr::Ssr::new(nerf, &self.cfg, bounds, vb.pp("nerf"))?);
         Ok(self)
     }
@@ -57,7 +65,7 @@ impl Policy {
 
     /// The greedy action for one observation, routed to SEP's `slot` (ignored without SEP).
     pub fn act(&self, obs: &Observation, slot: Option<usize>) -> anyhow::Result<Acted> {
-        let dev = Device::Cpu;
+        let dev = self.device.clone();
         let x = ModelInput::stack(std::iter::once(obs), &self.cfg, &dev)?;
         let codes = slot.map(|h| Codes::new(&[h], &dev)).transpose()?;
         let out = self.forward(&x, codes.as_ref(), None)?;
@@ -108,7 +116,7 @@ impl Policy {
             );
         }
         for (name, var) in &vars {
-            var.set(&tensors[name].to_dtype(DType::F32)?)?;
+            var.set(&tensors[name].to_dtype(DType::F32)?.to_device(&self.device)?)?;
         }
         Ok(())
     }

@@ -226,6 +226,9 @@ impl CustomOp2 for VoxelConv {
 /// `wb [m, size^3 * 4 + 1]` (`[w | b]`, the inputs in C order over the offsets, then channel).
 /// The voxels get no gradient (they are data).
 pub fn voxel_conv(voxels: &Tensor, wb: &Tensor, patch: usize, size: usize) -> Result<Tensor> {
+    if crate::kernels::composed::off_cpu(voxels) {
+        return crate::kernels::composed::voxel_conv(voxels, wb, patch, size, &CONV_CHANNELS);
+    }
     voxels.contiguous()?.apply_op2(&wb.contiguous()?, VoxelConv { patch, size })
 }
 

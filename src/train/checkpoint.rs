@@ -231,8 +231,8 @@ pub fn load_optimizer(dir: &Path, opt: &mut Lamb, st: &State) -> Result<()> {
         if mm.shape() != var.as_tensor().shape() {
             bail!("{}: moments of {n} have another shape", path.display());
         }
-        *m = mm.clone();
-        *v = vv.clone();
+        *m = mm.to_device(var.device())?;
+        *v = vv.to_device(var.device())?;
     }
     opt.steps = st.optimizer_steps;
     Ok(())

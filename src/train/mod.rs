@@ -4,6 +4,7 @@
 
 pub mod checkpoint;
 pub mod data;
+pub mod dist;
 pub mod lamb;
 pub mod ssr;
 pub mod step;

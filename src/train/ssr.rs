@@ -13,7 +13,7 @@ use crate::model::policy::Policy;
 use crate::model::render::Rays;
 use crate::voxel::GridSpec;
 use anyhow::{Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 
 /// The colour the rasteriser gives a pixel that sees nothing, as the renderer's background.
 fn background() -> [f32; 3] {
@@ -68,7 +68,7 @@ pub fn ssr_loss(
         return Ok(None);
     }
     let r = rays.len();
-    let dev = Device::Cpu;
+    let dev = policy.device.clone();
     let feats = out.features.as_ref().context("SSR needs the policy's features")?;
     let rendered = ssr.render(feats, &rays, background())?;
     let y = Tensor::from_vec(target, (r, 3), &dev)?;

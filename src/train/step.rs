@@ -12,7 +12,6 @@ use crate::model::policy::Policy;
 use crate::model::sep::Codes;
 use crate::strategy::{LossInput, Strategy};
 use anyhow::Result;
-use candle_core::Device;
 use std::path::Path;
 
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -85,6 +84,17 @@ impl LossTerms {
     /// The loss the optimiser minimised: the terms summed in their order.
     pub fn total(&self) -> f64 {
         self.as_array().iter().sum()
+    }
+
+    /// Every field in declaration order (what data-parallel ranks sum, `dist`).
+    pub fn to_array(&self) -> [f64; 7] {
+        [self.trans, self.rot, self.grip, self.coll, self.extra, self.ssr, self.ssr_sem]
+    }
+
+    /// The inverse of [`LossTerms::to_array`] (missing values read as zero).
+    pub fn from_array(v: &[f64]) -> LossTerms {
+        let at = |i: usize| v.get(i).copied().unwrap_or(0.0);
+        LossTerms { trans: at(0), rot: at(1), grip: at(2), coll: at(3), extra: at(4), ssr: at(5), ssr_sem: at(6) }
     }
 
     fn add(&mut self, o: &LossTerms) {
@@ -160,6 +170,35 @@ pub fn batch_grads(
     total.ok_or_else(|| anyhow::anyhow!("an empty batch"))
 }
 
+/// [`batch_grads`] on a data-parallel rank (`dist`): this rank's contiguous share of the batch
+/// (each sample weighted by its share of the whole batch, as a worker thread's part), its
+/// gradients summed over the ranks. One process is `batch_grads` itself.
+#[allow(clippy::too_many_arguments)]
+pub fn batch_grads_ranked(
+    policy: &Policy,
+    opt: &Lamb,
+    samples: Vec<super::data::Sample>,
+    codes: Option<&[usize]>,
+    workers: usize,
+    strategy: &dyn Strategy,
+    teacher: Option<&Policy>,
+    stage: usize,
+    ranks: &super::dist::Ranks,
+) -> Result<BatchGrads> {
+    if ranks.is_single() {
+        return batch_grads(policy, opt, samples, codes, workers, strategy, teacher, stage);
+    }
+    let b = samples.len();
+    let memory_in_batch = samples.iter().filter(|s| s.memory).count();
+    let (start, len) = ranks.share(b);
+    let mine: Vec<_> = samples.into_iter().skip(start).take(len).collect();
+    let part = Part { samples: mine, codes: codes.map(|c| c[start..start + len].to_vec()) };
+    let ctx = PartCtx { policy, opt, strategy, teacher, batch: b, memory_in_batch, stage };
+    let local = if len == 0 { (vec![None; opt.params.len()], LossTerms::default()) } else { part_grads(&ctx, part)? };
+    let like: Vec<_> = opt.params.iter().map(|(_, v, _, _)| v.as_tensor().clone()).collect();
+    ranks.reduce(local, &like)
+}
+
 /// One worker's share of a batch.
 struct Part {
     samples: Vec<super::data::Sample>,
@@ -183,7 +222,7 @@ struct PartCtx<'a> {
 /// gradients of every variable the stage trains (frozen ones, and whatever only they need, get
 /// none).
 fn part_grads(ctx: &PartCtx, part: Part) -> Result<BatchGrads> {
-    let dev = Device::Cpu;
+    let dev = ctx.policy.device.clone();
     let share = part.samples.len() as f64 / ctx.batch as f64;
     let memory: Vec<bool> = part.samples.iter().map(|s| s.memory).collect();
     let batch = to_batch(part.samples, &ctx.policy.cfg, &dev)?;
