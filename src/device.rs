@@ -2,10 +2,10 @@
 //!
 //! The default build has only the CPU. With `--features cuda` candle's CUDA backend is compiled
 //! in and `cuda:N` opens GPU `N`; a CPU-only build refuses `cuda` by name before anything on
-//! disk changes. On a GPU every fused CPU kernel of `crate::kernels` (and the fused attention and
-//! sparse voxel convolution of `crate::model`) takes its composition of candle ops instead
-//! (`kernels::composed`), which candle runs with its own CUDA kernels; the CPU kernels are the
-//! reference those compositions are tested against.
+//! disk changes. On a GPU every fused CPU kernel (src/kernels/, and the fused attention and sparse
+//! voxel convolution of src/model/) takes its composition of candle ops instead
+//! (src/kernels/composed.rs), which candle runs with its own CUDA kernels; the CPU kernels are
+//! the reference those compositions are tested against.
 
 use std::sync::atomic::{AtomicBool, Ordering};
 
@@ -63,7 +63,27 @@ impl DeviceSpec {
         match self {
             DeviceSpec::Cpu => Ok(candle_core::Device::Cpu),
             DeviceSpec::Cuda(n) => {
-                candle_core::Device::new_cuda(*n).map_err(|e| format!("device `{self}`: cannot open it: {e}"))
+                // cudarc panics when the driver library is missing (its dynamic loading): make that
+                // an error that names the device, without the panic's backtrace
+                let hook = std::panic::take_hook();
+                std::panic::set_hook(Box::new(|_| {}));
+                let opened = std::panic::catch_unwind(|| candle_core::Device::new_cuda(*n));
+                std::panic::set_hook(hook);
+                match opened {
+                    Ok(Ok(dev)) => Ok(dev),
+                    Ok(Err(e)) => Err(format!("device `{self}`: cannot open it: {e}")),
+                    Err(panic) => {
+                        let why = panic
+                            .downcast_ref::<String>()
+                            .map(String::as_str)
+                            .or_else(|| panic.downcast_ref::<&str>().copied())
+                            .unwrap_or("the CUDA libraries could not be loaded");
+                        let why = why.split(" - ").next().unwrap_or(why);
+                        Err(format!(
+                            "device `{self}`: cannot open it: {why} (is there a GPU and its driver? docs/gpu.md)"
+                        ))
+                    }
+                }
             }
         }
     }

@@ -95,7 +95,11 @@ fn a_cpu_build_refuses_gpu_flags_by_the_feature_they_need() {
     let cases: &[(&[&str], &str, bool)] = &[
         (&["train", "--setting", "kitchen-joint", "--device", "cuda"], "`cuda` feature", cfg!(feature = "cuda")),
         (&["eval", "--runs", "runs", "--device", "cuda:1"], "`cuda` feature", cfg!(feature = "cuda")),
-        (&["sweep", "--settings", "kitchen-joint", "--methods", "joint", "--seeds", "0", "--device", "cuda"], "`cuda` feature", cfg!(feature = "cuda")),
+        (
+            &["sweep", "--settings", "kitchen-joint", "--methods", "joint", "--seeds", "0", "--device", "cuda"],
+            "`cuda` feature",
+            cfg!(feature = "cuda"),
+        ),
         (&["train", "--setting", "kitchen-joint", "--gpus", "2"], "`nccl` feature", cfg!(feature = "nccl")),
     ];
     for (args, want, built) in cases {

@@ -13,6 +13,11 @@ Run (nothing here is part of the build or the tests):
     /tmp/tv/bin/python tools/peer_perceiver.py --threads 1
     /tmp/tv/bin/python tools/peer_perceiver.py --threads 2
 It prints the median and the best step time over `--steps` steps after a warm-up.
+
+On a GPU (docs/gpu.md), beside `NBAGENT_DEVICE=cuda cargo bench --features cuda --bench policy
+-- device_step`: `--device cuda --preset paper --batch 2` is the paper's model (100^3 grid in
+patches of 5, 2048 x 512 latents, 1 cross-attention head, 6 self-attention blocks of 8 heads of
+64, tokens of 128) without the voxel skip; `--bf16` runs the step under torch's bf16 autocast.
 """
 
 import argparse
@@ -22,9 +27,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-GRID, PATCH, CH = 32, 4, 10
-TD, LAT, LAT_DIM, HEADS, DH, DEPTH, FF = 64, 128, 128, 4, 32, 4, 4
+CH, FF = 10, 4
 LANG_LEN, LANG_DIM, ROT_BINS = 77, 384, 72
+# configs/model/{cpu,paper}.toml: grid, patch, token_dim, latents, latent_dim, cross_heads, self_heads, dim_head, depth
+PRESETS = {
+    "cpu": (32, 4, 64, 128, 128, 4, 4, 32, 4),
+    "paper": (100, 5, 128, 2048, 512, 1, 8, 64, 6),
+}
+GRID, PATCH, TD, LAT, LAT_DIM, CROSS_HEADS, SELF_HEADS, DH, DEPTH = PRESETS["cpu"]
 
 
 class GEGLU(nn.Module):
@@ -43,9 +53,10 @@ class FeedForward(nn.Module):
 
 
 class Attention(nn.Module):
-    def __init__(self, q_dim, c_dim, out_dim):
+    def __init__(self, q_dim, c_dim, out_dim, heads):
         super().__init__()
-        inner = HEADS * DH
+        self.heads = heads
+        inner = heads * DH
         self.to_q = nn.Linear(q_dim, inner, bias=False)
         self.to_kv = nn.Linear(c_dim, 2 * inner, bias=False)
         self.to_out = nn.Linear(inner, out_dim)
@@ -53,21 +64,22 @@ class Attention(nn.Module):
     def forward(self, x, ctx):
         b, n, _ = x.shape
         m = ctx.shape[1]
-        q = self.to_q(x).view(b, n, HEADS, DH).transpose(1, 2)
+        h = self.heads
+        q = self.to_q(x).view(b, n, h, DH).transpose(1, 2)
         k, v = self.to_kv(ctx).chunk(2, dim=-1)
-        k = k.reshape(b, m, HEADS, DH).transpose(1, 2)
-        v = v.reshape(b, m, HEADS, DH).transpose(1, 2)
+        k = k.reshape(b, m, h, DH).transpose(1, 2)
+        v = v.reshape(b, m, h, DH).transpose(1, 2)
         att = (q @ k.transpose(-1, -2)) * DH ** -0.5
         out = att.softmax(dim=-1) @ v
-        return self.to_out(out.transpose(1, 2).reshape(b, n, HEADS * DH))
+        return self.to_out(out.transpose(1, 2).reshape(b, n, h * DH))
 
 
 class Block(nn.Module):
-    def __init__(self, dim, ctx_dim=None):
+    def __init__(self, dim, heads, ctx_dim=None):
         super().__init__()
         self.norm_q = nn.LayerNorm(dim)
         self.norm_ctx = nn.LayerNorm(ctx_dim) if ctx_dim else None
-        self.attn = Attention(dim, ctx_dim or dim, dim)
+        self.attn = Attention(dim, ctx_dim or dim, dim, heads)
         self.norm_ff = nn.LayerNorm(dim)
         self.ff = FeedForward(dim)
 
@@ -88,11 +100,11 @@ class PerceiverIO(nn.Module):
         self.pos = nn.Parameter(torch.randn(1, LANG_LEN + t, TD) * 0.02)
         self.register_buffer("pos_fixed", torch.randn(1, LANG_LEN + t, TD) * 0.1)
         self.latents = nn.Parameter(torch.randn(LAT, LAT_DIM) * 0.02)
-        self.cross = Block(LAT_DIM, TD)
-        self.blocks = nn.ModuleList([Block(LAT_DIM) for _ in range(DEPTH)])
+        self.cross = Block(LAT_DIM, CROSS_HEADS, TD)
+        self.blocks = nn.ModuleList([Block(LAT_DIM, SELF_HEADS) for _ in range(DEPTH)])
         self.dec_norm_q = nn.LayerNorm(TD)
         self.dec_norm_ctx = nn.LayerNorm(LAT_DIM)
-        self.decoder = Attention(TD, LAT_DIM, TD)
+        self.decoder = Attention(TD, LAT_DIM, TD, CROSS_HEADS)
         self.trans = nn.Linear(TD + TD // 2, PATCH ** 3)
         pooled = TD + TD // 2 + LAT_DIM
         self.pooled_norm = nn.LayerNorm(pooled)
@@ -126,22 +138,32 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N")
+    ap.add_argument("--preset", default="cpu", choices=sorted(PRESETS))
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast (GPU)")
     args = ap.parse_args()
+    global GRID, PATCH, TD, LAT, LAT_DIM, CROSS_HEADS, SELF_HEADS, DH, DEPTH
+    GRID, PATCH, TD, LAT, LAT_DIM, CROSS_HEADS, SELF_HEADS, DH, DEPTH = PRESETS[args.preset]
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    model = PerceiverIO()
+    dev = torch.device(args.device)
+    model = PerceiverIO().to(dev)
     opt = torch.optim.AdamW(model.parameters(), lr=5e-4)
-    b = 4
-    vox = torch.rand(b, CH, GRID, GRID, GRID) * 2 - 1
-    proprio = torch.tensor([[1.0, 0.04, 0.04, 0.5]] * b)
-    lang = torch.rand(b, LANG_LEN, LANG_DIM) * 2 - 1
-    tv = torch.tensor([(i * 3 % GRID) * GRID * GRID + 5 * GRID + 7 for i in range(b)])
-    tr = torch.tensor([[0, 36, 71]] * b)
-    tg = torch.tensor([i % 2 for i in range(b)])
-    tc = torch.zeros(b, dtype=torch.long)
+    b = args.batch
+    vox = (torch.rand(b, CH, GRID, GRID, GRID) * 2 - 1).to(dev)
+    proprio = torch.tensor([[1.0, 0.04, 0.04, 0.5]] * b, device=dev)
+    lang = (torch.rand(b, LANG_LEN, LANG_DIM) * 2 - 1).to(dev)
+    tv = torch.tensor([(i * 3 % GRID) * GRID * GRID + 5 * GRID + 7 for i in range(b)], device=dev)
+    tr = torch.tensor([[0, 36, 71]] * b, device=dev)
+    tg = torch.tensor([i % 2 for i in range(b)], device=dev)
+    tc = torch.zeros(b, dtype=torch.long, device=dev)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
 
     def step():
-        trans, rot, grip, coll = model(vox, proprio, lang)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=args.bf16):
+            trans, rot, grip, coll = model(vox, proprio, lang)
+        trans, rot, grip, coll = trans.float(), rot.float(), grip.float(), coll.float()
         loss = (
             F.cross_entropy(trans, tv)
             + F.cross_entropy(rot.reshape(-1, ROT_BINS), tr.reshape(-1)) * 3
@@ -151,8 +173,10 @@ def main():
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        sync()
 
-    print(f"{sum(p.numel() for p in model.parameters())} parameters, {torch.get_num_threads()} threads")
+    n = sum(p.numel() for p in model.parameters())
+    print(f"{args.preset} preset, {n} parameters, batch {b}, {args.device}, {torch.get_num_threads()} threads")
     for _ in range(10):
         step()
     times = []

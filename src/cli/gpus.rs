@@ -4,7 +4,6 @@
 //! their run folders under `<run>/ranks/<r>`. It waits for them after its own training and fails
 //! if any of them failed. A rank started that way joins the communicator here too.
 
-use super::train::TrainArgs;
 use crate::train::dist::Ranks;
 use anyhow::Result;
 use std::path::{Path, PathBuf};
@@ -60,38 +59,39 @@ pub fn rank_args(args: impl Iterator<Item = String>) -> Vec<String> {
 }
 
 /// One process (`--gpus 1`), the launcher (`--gpus N`, no `--rank`) or a started rank.
-pub fn start(a: &TrainArgs, run_dir: &Path) -> Result<Gpus> {
-    if a.gpus <= 1 {
+/// `gpus` and `rank` are `train`'s `--gpus` and (hidden) `--rank`.
+pub fn start(gpus: usize, rank: Option<usize>, run_dir: &Path) -> Result<Gpus> {
+    if gpus <= 1 {
         return Ok(Gpus { ranks: Ranks::single(), run_dir: run_dir.to_path_buf(), children: Vec::new() });
     }
-    join(a, run_dir)
+    join(gpus, rank, run_dir)
 }
 
 #[cfg(not(feature = "nccl"))]
-fn join(a: &TrainArgs, _run_dir: &Path) -> Result<Gpus> {
+fn join(gpus: usize, _rank: Option<usize>, _run_dir: &Path) -> Result<Gpus> {
     // `Ranks::check_gpus` refused this before anything started
-    anyhow::bail!("--gpus {}: this binary was built without the `nccl` feature", a.gpus)
+    anyhow::bail!("--gpus {gpus}: this binary was built without the `nccl` feature")
 }
 
 #[cfg(feature = "nccl")]
-fn join(a: &TrainArgs, run_dir: &Path) -> Result<Gpus> {
+fn join(gpus: usize, rank: Option<usize>, run_dir: &Path) -> Result<Gpus> {
     let dev = crate::device::current();
-    if let Some(r) = a.rank {
-        if r == 0 || r >= a.gpus {
-            anyhow::bail!("--rank {r}: give 1 to {} (the launcher is rank 0)", a.gpus - 1);
+    if let Some(r) = rank {
+        if r == 0 || r >= gpus {
+            anyhow::bail!("--rank {r}: give 1 to {} (the launcher is rank 0)", gpus - 1);
         }
         let dir = rank_dir(run_dir, r);
         std::fs::create_dir_all(&dir)?;
-        return Ok(Gpus { ranks: Ranks::join(r, a.gpus, &dev)?, run_dir: dir, children: Vec::new() });
+        return Ok(Gpus { ranks: Ranks::join(r, gpus, &dev)?, run_dir: dir, children: Vec::new() });
     }
     if !crate::device::describe().starts_with("cuda:0") {
-        anyhow::bail!("--gpus {}: ranks run on cuda:0 .. cuda:{}; give --device cuda", a.gpus, a.gpus - 1);
+        anyhow::bail!("--gpus {}: ranks run on cuda:0 .. cuda:{}; give --device cuda", gpus, gpus - 1);
     }
     let id = Ranks::new_id()?;
     let exe = std::env::current_exe()?;
     let args = rank_args(std::env::args().skip(1));
     let mut children = Vec::new();
-    for r in 1..a.gpus {
+    for r in 1..gpus {
         std::fs::create_dir_all(rank_dir(run_dir, r))?;
         let log = std::fs::File::create(rank_dir(run_dir, r).join("rank.log"))?;
         let child = std::process::Command::new(&exe)
@@ -105,7 +105,7 @@ fn join(a: &TrainArgs, run_dir: &Path) -> Result<Gpus> {
     }
     // rank 0 joins last: NCCL's init waits for every rank
     std::env::set_var(crate::train::dist::ID_ENV, &id);
-    let ranks = Ranks::join(0, a.gpus, &dev)?;
+    let ranks = Ranks::join(0, gpus, &dev)?;
     Ok(Gpus { ranks, run_dir: run_dir.to_path_buf(), children })
 }
 

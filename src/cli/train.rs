@@ -151,7 +151,7 @@ pub fn run(a: TrainArgs) -> Result<i32> {
     if !a.no_record && a.rank.is_none() {
         record_missing(&setting, &a.data, a.threads)?;
     }
-    let gpus = super::gpus::start(&a, &run_dir)?;
+    let gpus = super::gpus::start(a.gpus, a.rank, &run_dir)?;
     let opts = RunOptions {
         data: a.data.clone(),
         run_dir: gpus.run_dir.clone(),

@@ -8,7 +8,9 @@ use crate::model::policy::Policy;
 use crate::train::checkpoint;
 use crate::train::data::{load_skill_with, SkillData, TrainEpisode};
 use crate::train::lamb::Lamb;
-use crate::train::step::{batch_grads_ranked, lr_at, open_slots, route_batch, train_routed_slots, LogLine, StageSummary};
+use crate::train::step::{
+    batch_grads_ranked, lr_at, open_slots, route_batch, train_routed_slots, LogLine, StageSummary,
+};
 use anyhow::{bail, Context, Result};
 use std::collections::BTreeMap;
 use std::io::Write;

@@ -102,7 +102,8 @@ pub fn voxel_conv(voxels: &Tensor, wb: &Tensor, patch: usize, size: usize, chann
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, heads: usize, d: usize) -> Result<Tensor> {
     let (b, n, _) = q.dims3()?;
     let m = k.dim(1)?;
-    let split = |t: &Tensor, len: usize| -> Result<Tensor> { t.reshape((b, len, heads, d))?.transpose(1, 2)?.contiguous() };
+    let split =
+        |t: &Tensor, len: usize| -> Result<Tensor> { t.reshape((b, len, heads, d))?.transpose(1, 2)?.contiguous() };
     let scores = crate::device::matmul(&(split(q, n)? * (d as f64).powf(-0.5))?, &split(k, m)?.t()?.contiguous()?)?;
     let att = softmax_last(&scores)?;
     crate::device::matmul(&att, &split(v, m)?)?.transpose(1, 2)?.reshape((b, n, heads * d))
@@ -140,25 +141,43 @@ mod tests {
         Var::from_tensor(&crate::util::randn(label, 0.0, 1.0, shape, DType::F64, &Device::Cpu).unwrap()).unwrap()
     }
 
-    /// Forward values and the gradients of every input of `fused` and `composed` (the same
-    /// inputs, a random linear loss of the output) agree to `tol`.
-    fn agree(name: &str, inputs: &[&Var], fused: impl Fn(&[Tensor]) -> Tensor, composed: impl Fn(&[Tensor]) -> Tensor) {
+    /// The device the compositions run on in `agree` (the CPU; a GPU in the `cuda` test) and the
+    /// relative tolerance there.
+    #[derive(Clone)]
+    struct On(Device, f64);
+
+    fn cpu() -> On {
+        On(Device::Cpu, 1e-9)
+    }
+
+    /// Forward values and the gradients of every input of `fused` (on the CPU) and `composed`
+    /// (on `on`'s device, from the same values) agree to `on`'s tolerance under a random linear
+    /// loss of the output. The composition receives the inputs already on its device.
+    fn agree_on(
+        on: &On,
+        name: &str,
+        inputs: &[&Var],
+        fused: impl Fn(&[Tensor]) -> Tensor,
+        composed: impl Fn(&[Tensor]) -> Tensor,
+    ) {
         let xs: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
-        let (a, b) = (fused(&xs), composed(&xs));
+        let there: Vec<Var> = xs.iter().map(|x| Var::from_tensor(&x.to_device(&on.0).unwrap()).unwrap()).collect();
+        let ys: Vec<Tensor> = there.iter().map(|v| v.as_tensor().clone()).collect();
+        let (a, b) = (fused(&xs), composed(&ys));
         assert_eq!(a.dims(), b.dims(), "{name}: shapes");
         let r = crate::util::randn(&format!("composed/{name}"), 0.0, 1.0, a.dims(), DType::F64, &Device::Cpu).unwrap();
         let ga = (&a * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let gb = (&b * &r).unwrap().sum_all().unwrap().backward().unwrap();
+        let gb = (&b * &r.to_device(&on.0).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
         let close = |what: &str, x: &Tensor, y: &Tensor| {
             let (x, y) = (values(x).unwrap(), values(y).unwrap());
             assert_eq!(x.len(), y.len());
             let worst = x.iter().zip(&y).map(|(p, q)| (p - q).abs() / (1.0 + q.abs())).fold(0.0, f64::max);
-            assert!(worst < 1e-9, "{name} {what}: worst relative difference {worst:e}");
+            assert!(worst < on.1, "{name} {what}: worst relative difference {worst:e}");
         };
         close("forward", &a, &b);
         assert!(values(&a).unwrap().iter().any(|v| *v != 0.0), "{name}: an all-zero output checks nothing");
-        for (i, v) in inputs.iter().enumerate() {
-            match (ga.get(v.as_tensor()), gb.get(v.as_tensor())) {
+        for (i, (v, w)) in inputs.iter().zip(&there).enumerate() {
+            match (ga.get(v.as_tensor()), gb.get(w.as_tensor())) {
                 (Some(x), Some(y)) => close(&format!("gradient {i}"), x, y),
                 (None, None) => {}
                 // a gradient that is zero on one side may be missing on the other
@@ -171,24 +190,61 @@ mod tests {
 
     #[test]
     fn the_gpu_compositions_match_the_fused_cpu_kernels_values_and_gradients() {
+        every_composition(&cpu());
+    }
+
+    /// Where a GPU is present (a `cuda` build on a machine with one), the compositions on the
+    /// GPU against the fused kernels on the CPU, in f64; skipped with a note where none is.
+    #[cfg(feature = "cuda")]
+    #[test]
+    fn the_compositions_on_a_gpu_match_the_fused_cpu_kernels() {
+        match Device::new_cuda(0) {
+            Ok(dev) => {
+                let on = On(dev, 1e-7);
+                every_composition(&on);
+                dense_convolution(&on);
+            }
+            Err(e) => eprintln!("no GPU here ({e}): the GPU comparison is skipped"),
+        }
+    }
+
+    fn every_composition(on: &On) {
         let x = randn("c/x", &[3, 5, 8]);
-        agree("softmax", &[&x], |t| crate::kernels::softmax_last(&(&t[0] * 4.0).unwrap()).unwrap(), |t| {
-            softmax_last(&(&t[0] * 4.0).unwrap()).unwrap()
-        });
+        agree_on(
+            on,
+            "softmax",
+            &[&x],
+            |t| crate::kernels::softmax_last(&(&t[0] * 4.0).unwrap()).unwrap(),
+            |t| softmax_last(&(&t[0] * 4.0).unwrap()).unwrap(),
+        );
         let (w, b) = (randn("c/w", &[8]), randn("c/b", &[8]));
-        agree(
+        agree_on(
+            on,
             "layer norm",
             &[&x, &w, &b],
             |t| crate::kernels::layer_norm(&t[0], &t[1], &t[2], 1e-5).unwrap(),
             |t| layer_norm(&t[0], &t[1], &t[2], 1e-5).unwrap(),
         );
-        agree("bias", &[&x, &b], |t| crate::kernels::add_bias(&t[0], &t[1]).unwrap(), |t| add_bias(&t[0], &t[1]).unwrap());
-        agree("geglu", &[&x], |t| crate::kernels::geglu(&t[0]).unwrap(), |t| geglu(&t[0]).unwrap());
-        agree("leaky relu", &[&x], |t| crate::kernels::leaky_relu(&t[0], 0.02).unwrap(), |t| leaky_relu(&t[0], 0.02).unwrap());
+        agree_on(
+            on,
+            "bias",
+            &[&x, &b],
+            |t| crate::kernels::add_bias(&t[0], &t[1]).unwrap(),
+            |t| add_bias(&t[0], &t[1]).unwrap(),
+        );
+        agree_on(on, "geglu", &[&x], |t| crate::kernels::geglu(&t[0]).unwrap(), |t| geglu(&t[0]).unwrap());
+        agree_on(
+            on,
+            "leaky relu",
+            &[&x],
+            |t| crate::kernels::leaky_relu(&t[0], 0.02).unwrap(),
+            |t| leaky_relu(&t[0], 0.02).unwrap(),
+        );
         // the voxel skip, with and without the data channels' gradient cut
         let (sx, swb, sg) = (randn("c/sx", &[6, 8, 5]), randn("c/swb", &[4, 6]), randn("c/sg", &[6, 4]));
         for from in [0, 2] {
-            agree(
+            agree_on(
+                on,
                 &format!("voxel skip from {from}"),
                 &[&sx, &swb, &sg],
                 |t| crate::kernels::voxel_skip_dx_from(&t[0], &t[1], &t[2], 0.02, from).unwrap(),
@@ -198,14 +254,16 @@ mod tests {
         // attention, self and cross
         let (h, d) = (2, 3);
         let qkv = randn("c/qkv", &[2, 5, 3 * h * d]);
-        agree(
+        agree_on(
+            on,
             "self-attention",
             &[&qkv],
             |t| crate::model::attn::self_attention(&t[0], h, d).unwrap(),
             |t| self_attention(&t[0], h, d).unwrap(),
         );
         let (q, kv) = (randn("c/q", &[2, 4, h * d]), randn("c/kv", &[2, 7, 2 * h * d]));
-        agree(
+        agree_on(
+            on,
             "cross-attention",
             &[&q, &kv],
             |t| crate::model::attn::cross_attention(&t[0], &t[1], h, d).unwrap(),
@@ -215,6 +273,10 @@ mod tests {
 
     #[test]
     fn the_dense_voxel_convolution_matches_the_sparse_one() {
+        dense_convolution(&cpu());
+    }
+
+    fn dense_convolution(on: &On) {
         use crate::model::vconv::{conv_inputs, voxel_conv as sparse, CONV_CHANNELS};
         use rand::Rng;
         let (b, n, p) = (2, 4, 2);
@@ -233,7 +295,8 @@ mod tests {
         let vox = Var::from_tensor(&Tensor::from_vec(v, (b, CHANNELS, n, n, n), &Device::Cpu).unwrap()).unwrap();
         for size in [3, 5] {
             let wb = randn(&format!("c/vwb{size}"), &[5, conv_inputs(size) + 1]);
-            agree(
+            agree_on(
+                on,
                 &format!("voxel conv {size}"),
                 &[&vox, &wb],
                 |t| sparse(&t[0], &t[1], p, size).unwrap(),

@@ -15,7 +15,6 @@
 //! Without the `nccl` feature a run is one process ([`Ranks::single`]), and `--gpus` above 1 is
 //! refused by name.
 
-use super::step::{BatchGrads, LossTerms};
 use anyhow::Result;
 use candle_core::Tensor;
 
@@ -98,8 +97,9 @@ impl Ranks {
         ((0..self.rank).map(len).sum(), len(self.rank))
     }
 
-    /// Sum every rank's gradients and loss terms: the whole batch's.
-    pub fn reduce(&self, (grads, terms): BatchGrads, like: &[Tensor]) -> Result<BatchGrads> {
+    /// Sum every rank's gradients (in the optimiser's order, `like` its variables) and loss terms
+    /// (`step::LossTerms::to_array`): the whole batch's.
+    pub fn reduce(&self, grads: Vec<Option<Tensor>>, terms: [f64; 7], like: &[Tensor]) -> Result<Grads> {
         if self.is_single() {
             return Ok((grads, terms));
         }
@@ -115,11 +115,15 @@ impl Ranks {
                 (None, true) => Some(self.all_reduce_sum(&w.zeros_like()?)?),
             });
         }
-        let t = terms.to_array();
-        let summed = self.all_reduce_sum(&Tensor::new(&t, &dev)?)?.to_vec1::<f64>()?;
-        Ok((out, LossTerms::from_array(&summed)))
+        let summed = self.all_reduce_sum(&Tensor::new(&terms, &dev)?)?.to_vec1::<f64>()?;
+        let mut t = [0f64; 7];
+        t.copy_from_slice(&summed);
+        Ok((out, t))
     }
 }
+
+/// Gradients in the optimiser's order and the seven loss terms.
+pub type Grads = (Vec<Option<Tensor>>, [f64; 7]);
 
 #[cfg(feature = "nccl")]
 mod nccl {
@@ -225,11 +229,11 @@ mod tests {
     fn one_process_reduces_to_itself_and_gpus_are_checked() {
         let r = Ranks::single();
         let t = Tensor::new(&[1.0f32, 2.0], &candle_core::Device::Cpu).unwrap();
-        let g = (vec![Some(t.clone()), None], LossTerms::from_array(&[1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]));
-        let (out, terms) = r.reduce(g, &[t.clone(), t.clone()]).unwrap();
+        let terms = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0];
+        let (out, back) = r.reduce(vec![Some(t.clone()), None], terms, &[t.clone(), t.clone()]).unwrap();
         assert_eq!(out[0].as_ref().unwrap().to_vec1::<f32>().unwrap(), vec![1.0, 2.0]);
         assert!(out[1].is_none());
-        assert_eq!(terms.to_array(), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]);
+        assert_eq!(back, terms);
         assert!(Ranks::check_gpus(1, false).is_ok());
         assert!(Ranks::check_gpus(0, true).unwrap_err().to_string().contains("--gpus 0"));
         let e = Ranks::check_gpus(2, true).unwrap_err().to_string();

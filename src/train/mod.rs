@@ -6,6 +6,7 @@ pub mod checkpoint;
 pub mod data;
 pub mod dist;
 pub mod lamb;
+pub mod lamb_device;
 pub mod ssr;
 pub mod step;
 

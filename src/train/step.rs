@@ -196,7 +196,8 @@ pub fn batch_grads_ranked(
     let ctx = PartCtx { policy, opt, strategy, teacher, batch: b, memory_in_batch, stage };
     let local = if len == 0 { (vec![None; opt.params.len()], LossTerms::default()) } else { part_grads(&ctx, part)? };
     let like: Vec<_> = opt.params.iter().map(|(_, v, _, _)| v.as_tensor().clone()).collect();
-    ranks.reduce(local, &like)
+    let (grads, terms) = ranks.reduce(local.0, local.1.to_array(), &like)?;
+    Ok((grads, LossTerms::from_array(&terms)))
 }
 
 /// One worker's share of a batch.
