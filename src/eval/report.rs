@@ -407,6 +407,43 @@ impl<'a> Groups<'a> {
             }
             md.push('\n');
         }
+        if range == PAPER_METRICS {
+            self.bound_rows(md, names.len());
+        }
+    }
+
+    /// The joint runs (one stage) as upper bounds of the continual settings beside them, the
+    /// paper's PerAct and GNFactor rows: per seed, the joint policy's success on the continual
+    /// setting's base skills, its later skills and all of them (Base, Novel, All); Avg and For
+    /// do not apply. A setting whose skills the joint run did not learn gets "-".
+    fn bound_rows(&self, md: &mut String, columns: usize) {
+        let is_joint = |g: &Group| g.runs.iter().all(|r| r.matrix.stage_of.iter().all(|&s| s == 0));
+        for j in self.groups.iter().filter(|g| is_joint(g)) {
+            let mut row = format!("| {} (bound: {}) |", j.method, j.setting);
+            let mut any = false;
+            for s in &self.settings {
+                let cont = self.groups.iter().find(|g| &g.setting == s && !is_joint(g)).map(|g| g.runs[0]);
+                let per_seed: Option<Vec<[f64; 3]>> =
+                    cont.and_then(|c| j.runs.iter().map(|r| bound_values(r, c)).collect());
+                match per_seed {
+                    Some(v) if !v.is_empty() => {
+                        any = true;
+                        for k in 0..3 {
+                            let e = Estimate::of(&v.iter().map(|x| x[k]).collect::<Vec<_>>());
+                            // Base, Novel, All sit in the table's first, second and third columns
+                            row.push_str(&format!(" {} |", cell(e)));
+                        }
+                        row.push_str(&" - |".repeat(columns.saturating_sub(3)));
+                        row.push_str(&format!(" {} |", j.runs.len()));
+                    }
+                    _ => row.push_str(&" - |".repeat(columns + 1)),
+                }
+            }
+            if any {
+                md.push_str(&row);
+                md.push('\n');
+            }
+        }
     }
 
     /// Each method's per-seed difference against `base` on the paper's five metrics.
@@ -473,6 +510,27 @@ impl<'a> Groups<'a> {
             md.push('\n');
         }
     }
+}
+
+/// A joint run's final success averaged over continual run `cont`'s base skills (learned in its
+/// first stage), its later skills and all of them; `None` when the joint run lacks one of them.
+fn bound_values(joint: &Results, cont: &Results) -> Option<[f64; 3]> {
+    let last = joint.matrix.rows.last()?;
+    let (mut base, mut novel) = (Vec::new(), Vec::new());
+    for (sk, &st) in cont.matrix.skills.iter().zip(&cont.matrix.stage_of) {
+        let i = joint.matrix.skills.iter().position(|s| s == sk)?;
+        if st == 0 {
+            base.push(last[i]);
+        } else {
+            novel.push(last[i]);
+        }
+    }
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let all: Vec<f64> = base.iter().chain(&novel).copied().collect();
+    if all.is_empty() || novel.is_empty() {
+        return None;
+    }
+    Some([mean(&base), mean(&novel), mean(&all)])
 }
 
 fn cell(e: Option<Estimate>) -> String {
@@ -594,5 +652,60 @@ pub fn csv_field(s: &str) -> String {
         format!("\"{}\"", s.replace('"', "\"\""))
     } else {
         s.to_string()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn run(
+        setting: &str,
+        method: &str,
+        seed: u64,
+        skills: &[&str],
+        stage_of: Vec<usize>,
+        rows: Vec<Vec<f64>>,
+    ) -> Results {
+        let matrix = Matrix { skills: skills.iter().map(|s| s.to_string()).collect(), stage_of, rows };
+        let metrics = matrix.metrics().unwrap();
+        Results {
+            format: "test".into(),
+            setting: setting.into(),
+            method: method.into(),
+            seed,
+            order: 1,
+            stages_total: matrix.rows.len(),
+            matrix,
+            metrics,
+            evals: Vec::new(),
+            compute: Compute::default(),
+            routing_accuracy: None,
+            provenance: Vec::new(),
+        }
+    }
+
+    /// A joint run is a bound row of the continual setting beside it: its success on that
+    /// setting's base skills, later skills and all of them, averaged over its seeds.
+    #[test]
+    fn joint_runs_are_the_continual_tables_bound_rows() {
+        let sk = ["a", "b", "c"];
+        let runs = vec![
+            run("k-2-1", "er", 0, &sk, vec![0, 0, 1], vec![vec![50.0, 30.0, f64::NAN], vec![40.0, 20.0, 10.0]]),
+            run("k-joint", "joint", 0, &sk, vec![0, 0, 0], vec![vec![80.0, 40.0, 20.0]]),
+            run("k-joint", "joint", 1, &sk, vec![0, 0, 0], vec![vec![60.0, 40.0, 30.0]]),
+        ];
+        let (md, _) = comparison(&runs, None);
+        // base (80 + 40) / 2 = 60 and (60 + 40) / 2 = 50: 55; novel 20 and 30: 25; all 140/3 and 130/3: 45
+        let row = md.lines().find(|l| l.starts_with("| joint (bound: k-joint) |")).expect("a bound row");
+        let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+        assert!(
+            cells[2].starts_with("55.0 ±") && cells[3].starts_with("25.0 ±") && cells[4].starts_with("45.0 ±"),
+            "{row}"
+        );
+        assert_eq!((cells[5], cells[6], cells[7]), ("-", "-", "2"), "{row}");
+        // a continual setting whose skills the joint run lacks gets no bound
+        let other = run("l-1-1", "er", 0, &["x", "y"], vec![0, 1], vec![vec![10.0, f64::NAN], vec![5.0, 5.0]]);
+        assert!(bound_values(&runs[1], &other).is_none());
     }
 }
