@@ -42,9 +42,11 @@ fn main() {
             let (mut all, mut kept) = (Vec::new(), Vec::new());
             for &k in &ep.keyframes {
                 let cur = ep.states[k];
-                let moved = (cur.position - prev.position).length() > 0.005
-                    || cur.rotation.angle_between(prev.rotation) > 2f32.to_radians();
-                let rest = !moved && cur.gripper_open() == prev.gripper_open();
+                use nbagent::data::keyframes::{is_rest, REST_ANGLE_DEG, REST_DISTANCE};
+                let moved = (cur.position - prev.position).length() > REST_DISTANCE
+                    || cur.rotation.angle_between(prev.rotation) > REST_ANGLE_DEG.to_radians();
+                // what `[train] keyframes = "no-rests"` leaves out
+                let rest = is_rest(&prev, &cur);
                 if moved {
                     moves += 1;
                 } else if !rest {

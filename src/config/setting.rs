@@ -107,6 +107,28 @@ pub struct TrainConfig {
     pub log_every: u64,
     #[serde(default = "default_checkpoint_every")]
     pub checkpoint_every: u64,
+    /// Which keyframes the training pairs target: `all` (PerAct's rule, the default) or
+    /// `no-rests` (without the keyframes that move nothing; docs/training.md "Keyframe rests").
+    #[serde(default, skip_serializing_if = "KeyframeRule::is_default")]
+    pub keyframes: KeyframeRule,
+}
+
+/// Which keyframes training targets (`[train] keyframes`): PerAct's rule as discovered (`all`, the
+/// default), or without its rests (`no-rests`, issue 28's lever: a keyframe that moves the gripper
+/// under 5 mm and 2 degrees from the one before and leaves its fingers' state, `data::keyframes`).
+/// Recorded episodes keep every keyframe either way.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum KeyframeRule {
+    #[default]
+    All,
+    NoRests,
+}
+
+impl KeyframeRule {
+    pub fn is_default(&self) -> bool {
+        *self == KeyframeRule::All
+    }
 }
 
 fn default_warmup() -> u64 {

@@ -71,9 +71,72 @@ pub fn discover(states: &[GripperState], dt: f32) -> Vec<usize> {
     keys
 }
 
+/// A keyframe that moves the gripper by at most this much from the keyframe before it (the first:
+/// from the episode's start), and leaves the fingers' open state as it was, is a **rest**: the
+/// executor paused, or the fingers finished closing (issue 28; `diagnostics/keyframe_rests.rs`).
+pub const REST_DISTANCE: f32 = 0.005; // m
+pub const REST_ANGLE_DEG: f32 = 2.0;
+
+/// Is keyframe state `cur` a rest after `prev` (the previous keyframe's state)?
+pub fn is_rest(prev: &GripperState, cur: &GripperState) -> bool {
+    let moved = (cur.position - prev.position).length() > REST_DISTANCE
+        || cur.rotation.angle_between(prev.rotation) > REST_ANGLE_DEG.to_radians();
+    !moved && cur.gripper_open() == prev.gripper_open()
+}
+
+/// `keyframes` less its rests, each compared with the keyframe before it in the full list (a
+/// run of rests after a move are all rests); the full list if every keyframe were a rest.
+pub fn without_rests(states: &[GripperState], keyframes: &[usize]) -> Vec<usize> {
+    let Some(first) = states.first() else { return keyframes.to_vec() };
+    let mut prev = *first;
+    let mut kept = Vec::with_capacity(keyframes.len());
+    for &k in keyframes {
+        let cur = states[k];
+        if !is_rest(&prev, &cur) {
+            kept.push(k);
+        }
+        prev = cur;
+    }
+    if kept.is_empty() {
+        keyframes.to_vec()
+    } else {
+        kept
+    }
+}
+
+pub use crate::config::setting::KeyframeRule;
+
+/// The keyframes of an episode's `states` that `rule` keeps (`[train] keyframes`).
+pub fn kept(rule: KeyframeRule, states: &[GripperState], keyframes: &[usize]) -> Vec<usize> {
+    match rule {
+        KeyframeRule::All => keyframes.to_vec(),
+        KeyframeRule::NoRests => without_rests(states, keyframes),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A move, a rest at the same pose, a grasp in place, a rest after it, a final move: the
+    /// rests go, the grasp in place stays.
+    #[test]
+    fn rests_are_the_keyframes_that_change_nothing() {
+        let s = vec![
+            state(0.0, 1.0),
+            state(0.05, 1.0),  // 1: a move
+            state(0.052, 1.0), // 2: a rest (2 mm)
+            state(0.052, 0.0), // 3: a grasp in place
+            state(0.052, 0.0), // 4: a rest
+            state(0.2, 0.0),   // 5: a move
+        ];
+        let keys = [1, 2, 3, 4, 5];
+        assert_eq!(without_rests(&s, &keys), vec![1, 3, 5]);
+        assert_eq!(kept(KeyframeRule::All, &s, &keys), keys.to_vec());
+        assert_eq!(kept(KeyframeRule::NoRests, &s, &keys), vec![1, 3, 5]);
+        // nothing but rests: the list as it was
+        assert_eq!(without_rests(&s[..1].repeat(3), &[1, 2]), vec![1, 2]);
+    }
 
     fn state(x: f32, open: f32) -> GripperState {
         GripperState {

@@ -9,5 +9,6 @@ pub mod pairs;
 pub mod record;
 
 pub use episode::{DataError, Episode, Frames, FORMAT_VERSION};
+pub use keyframes::KeyframeRule;
 pub use keyframes::{discover, GripperState};
-pub use pairs::{training_pairs, Pair};
+pub use pairs::{training_pairs, training_pairs_of, Pair};

@@ -22,10 +22,15 @@ pub struct Pair {
 }
 
 pub fn training_pairs(ep: &Episode) -> Vec<Pair> {
+    training_pairs_of(ep, &ep.keyframes)
+}
+
+/// [`training_pairs`] over a subset of the episode's keyframes (`KeyframeRule::apply`).
+pub fn training_pairs_of(ep: &Episode, keyframes: &[usize]) -> Vec<Pair> {
     let n = ep.states.len();
     let mut out = Vec::new();
     for start in (0..n).step_by(START_EVERY) {
-        let chain: Vec<usize> = ep.keyframes.iter().copied().filter(|&k| k > start).collect();
+        let chain: Vec<usize> = keyframes.iter().copied().filter(|&k| k > start).collect();
         let mut obs = start;
         for (t, &k) in chain.iter().enumerate() {
             let s = &ep.states[obs];

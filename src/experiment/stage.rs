@@ -129,7 +129,11 @@ pub fn prepare(run: &mut Run, cache: &mut BTreeMap<String, SkillData>, m: usize)
         if !cache.contains_key(sk) {
             let views = run.strategy.ssr().map_or(0, |s| s.views);
             let teacher = run.teacher_net.as_ref();
-            cache.insert(sk.clone(), load_skill_with(&opts.data, sk, setting.episodes, opts.threads, views, teacher)?);
+            let rule = setting.train.keyframes;
+            cache.insert(
+                sk.clone(),
+                load_skill_with(&opts.data, sk, setting.episodes, opts.threads, views, teacher, rule)?,
+            );
         }
     }
     let teacher = if (run.strategy.teacher() || run.strategy.herding()) && m > 0 {

@@ -8,7 +8,7 @@
 
 use crate::config::ModelConfig;
 use crate::data::episode::Episode;
-use crate::data::pairs::{training_pairs, Pair};
+use crate::data::pairs::{training_pairs_of, Pair};
 use crate::lang::{Encoded, TextEncoder};
 use crate::model::input::{ModelInput, Observation, Observer};
 use crate::model::perceiver::QTargets;
@@ -72,16 +72,18 @@ pub struct TrainEpisode {
 impl TrainEpisode {
     /// The episode as training reads it; with `views`, its NeRF views at the observed steps too.
     pub fn from_episode(ep: &Episode, file: &Path) -> Result<TrainEpisode> {
-        Self::from_episode_with(ep, file, 0, None)
+        Self::from_episode_with(ep, file, 0, None, crate::data::KeyframeRule::All)
     }
 
     /// [`TrainEpisode::from_episode`], keeping `views` of the NeRF views (evenly spaced over the
-    /// ring; 0: none) and, given the episode's teacher maps, those views' maps.
+    /// ring; 0: none) and, given the episode's teacher maps, those views' maps; its pairs target
+    /// the keyframes `rule` keeps.
     pub fn from_episode_with(
         ep: &Episode,
         file: &Path,
         views: usize,
         maps: Option<&crate::teacher::cache::EpisodeMaps>,
+        rule: crate::data::KeyframeRule,
     ) -> Result<TrainEpisode> {
         let f = &ep.frames;
         let k = f.intrinsics;
@@ -90,7 +92,7 @@ impl TrainEpisode {
             intrinsics: Intrinsics { width: f.width, height: f.height, fx: k[0], fy: k[4], cx: k[2], cy: k[5] },
             pose: Pose::from_mat4(rapier3d::glamx::Mat4::from_cols_array(&f.extrinsics)),
         };
-        let pairs = training_pairs(ep);
+        let pairs = training_pairs_of(ep, &crate::data::keyframes::kept(rule, &ep.states, &ep.keyframes));
         let mut need: Vec<usize> = pairs.iter().map(|p| p.obs_step).collect();
         need.sort_unstable();
         need.dedup();
@@ -206,12 +208,12 @@ pub fn episode_files(data: &Path, skill: &str, n: usize) -> Result<Vec<PathBuf>>
 /// out with a note on stderr, as RLBench's `get_demos` drops a failed attempt: the skill trains
 /// on the successful ones among its first `n`.
 pub fn load_skill(data: &Path, skill: &str, n: usize, threads: usize) -> Result<SkillData> {
-    load_skill_with(data, skill, n, threads, 0, None)
+    load_skill_with(data, skill, n, threads, 0, None, crate::data::KeyframeRule::All)
 }
 
 /// [`load_skill`], keeping `views` of each frame's NeRF views (SSR; 0: none) and, with `teacher`,
 /// their feature maps from each episode's teacher cache (built where missing or stale, with a note
-/// on stderr: `teacher::cache`).
+/// on stderr: `teacher::cache`); the pairs target the keyframes `rule` keeps.
 pub fn load_skill_with(
     data: &Path,
     skill: &str,
@@ -219,6 +221,7 @@ pub fn load_skill_with(
     threads: usize,
     views: usize,
     teacher: Option<&crate::teacher::cache::LazyTeacher>,
+    rule: crate::data::KeyframeRule,
 ) -> Result<SkillData> {
     let files = episode_files(data, skill, n)?;
     let built = std::sync::atomic::AtomicUsize::new(0);
@@ -244,7 +247,7 @@ pub fn load_skill_with(
             }
             None => None,
         };
-        TrainEpisode::from_episode_with(&ep, f, views, maps.as_ref()).map(Some)
+        TrainEpisode::from_episode_with(&ep, f, views, maps.as_ref(), rule).map(Some)
     })
     .into_iter()
     .collect::<Result<Vec<_>>>()?;
