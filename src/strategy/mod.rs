@@ -62,9 +62,15 @@ pub fn no_variant(_: &Setting) -> Option<String> {
 
 /// The method of a checked setting with its variant: `nbagent`, or `nbagent/opened`.
 pub fn run_label(setting: &Setting) -> String {
-    match method(&setting.method).ok().and_then(|m| (m.variant)(setting)) {
-        Some(v) => format!("{}/{v}", setting.method),
-        None => setting.method.clone(),
+    let mut parts: Vec<String> = method(&setting.method).ok().and_then(|m| (m.variant)(setting)).into_iter().collect();
+    // a replay memory of another size than the paper's (its ablation)
+    let replays = for_method(setting).map(|s| s.replay()).unwrap_or(false);
+    if replays && setting.memory != crate::config::setting::DEFAULT_MEMORY_PER_SKILL {
+        parts.push(format!("mem{}", setting.memory));
+    }
+    match parts.is_empty() {
+        true => setting.method.clone(),
+        false => format!("{}/{}", setting.method, parts.join("-")),
     }
 }
 
@@ -306,7 +312,7 @@ mod tests {
         old.as_object_mut().unwrap().remove("sep");
         let stored = stored_setting(&old.to_string(), &src).unwrap();
         let sep: nbagent::SepOptions = options_of(&stored, "sep");
-        assert_eq!(sep, nbagent::SepOptions { delta: 0.8, trains: nbagent::SlotRule::Opened });
+        assert_eq!(sep, nbagent::SepOptions { delta: 0.8, trains: nbagent::SlotRule::Opened, enabled: true });
         // a stored setting that has the table keeps it
         let kept = stored_setting(&serde_json::to_string(&new).unwrap(), &src).unwrap();
         assert_eq!(kept, new);
@@ -325,6 +331,23 @@ mod tests {
         assert_eq!(run_label(&checked(&both).unwrap()), "nbagent/opened-delta0.9");
         let er = base.replace("method = \"nbagent\"", "method = \"er\"");
         assert_eq!(run_label(&checked(&er.replace("trains = \"routed\"", "trains = \"opened\"")).unwrap()), "er");
+        // the paper's module ablations, its hyper-parameter sweeps and memory sizes
+        let with = |extra: &str| run_label(&checked(&format!("{base}\n{extra}")).unwrap());
+        let no_sep = base.replace("trains = \"routed\"", "trains = \"routed\"\nenabled = false");
+        assert_eq!(run_label(&checked(&no_sep).unwrap()), "nbagent/no-sep");
+        let no_srd = base.replace("lambda = 0.2", "lambda = 0.0");
+        assert_eq!(run_label(&checked(&no_srd).unwrap()), "nbagent/no-srd");
+        let both = no_sep.replace("lambda = 0.2", "lambda = 0.0");
+        assert_eq!(run_label(&checked(&both).unwrap()), "nbagent/no-sep-no-srd");
+        assert_eq!(run_label(&checked(&base.replace("lambda = 0.2", "lambda = 0.5")).unwrap()), "nbagent/lambda2-0.5");
+        assert_eq!(with("[ssr]\nlambda1 = 0.3"), "nbagent/lambda1-0.3");
+        assert_eq!(with("[ssr]\nenabled = false"), "nbagent/no-ssr");
+        assert_eq!(run_label(&checked(&base.replace("memory = 4", "memory = 6")).unwrap()), "nbagent/mem6");
+        assert_eq!(run_label(&checked(&er.replace("memory = 4", "memory = 2")).unwrap()), "er/mem2");
+        // without SEP NBAgent is PerAct's model, trained whole in every stage
+        let s = for_method(&checked(&no_sep).unwrap()).unwrap();
+        assert_eq!(s.model(), crate::model::perceiver::ModelKind::Plain);
+        assert!(s.trainable("blocks.0.attn.to_q.weight", 3, None));
     }
 
     /// The registry's names are unique, every one builds a strategy of its own name, and each

@@ -13,6 +13,12 @@
 //!   policy's encoder features renders the recorded views' colour and the teacher's semantic
 //!   features, with the previous stage's NeRF distilled on old skills' rays; the head trains in
 //!   every stage. `[ssr] enabled = false` is the ablation without it (labelled `nbagent/no-ssr`).
+//!
+//! The paper's module ablations are setting keys, each with its run label: `[sep] enabled =
+//! false` (Ours-w/oSEP: the plain PerAct model trained whole in every stage, as ER, with SRD and
+//! SSR; `no-sep`), `[srd] lambda = 0` (Ours-w/oSRD; `no-srd`), both (Ours-w/oSEP&SRD), and
+//! `[ssr] enabled = false`; other values of `lambda_2` and `lambda_1` are labelled
+//! `lambda2-<v>` and `lambda1-<v>` (the paper's hyper-parameter figure).
 
 use super::kd::{check_weight_and_temperature, kl_heads};
 use super::{LossInput, Method, Strategy};
@@ -32,7 +38,11 @@ pub const METHOD: Method = Method {
     legacy: &[("sep", "trains = \"opened\""), ("ssr", "enabled = false")],
     variant: |s| {
         let sep: SepOptions = super::options_of(s, "sep");
+        let srd: SrdOptions = super::options_of(s, "srd");
         let mut v = Vec::new();
+        if !sep.enabled {
+            v.push("no-sep".to_string());
+        }
         match sep.trains {
             SlotRule::Routed => {}
             SlotRule::RoutedAndMemory => v.push("routed-and-memory".to_string()),
@@ -41,11 +51,19 @@ pub const METHOD: Method = Method {
         if sep.delta != SepOptions::default().delta {
             v.push(format!("delta{}", sep.delta));
         }
+        if srd.lambda == 0.0 {
+            v.push("no-srd".to_string());
+        } else if srd.lambda != SrdOptions::default().lambda {
+            v.push(format!("lambda2-{}", srd.lambda));
+        }
         let ssr: super::ssr::SsrOptions = super::options_of(s, "ssr");
         if !ssr.enabled {
             v.push("no-ssr".to_string());
         } else if !ssr.has_teacher() {
             v.push("nerf-only".to_string());
+        }
+        if ssr.enabled && ssr.lambda1 != super::ssr::SsrOptions::default().lambda1 {
+            v.push(format!("lambda1-{}", ssr.lambda1));
         }
         (!v.is_empty()).then(|| v.join("-"))
     },
@@ -59,6 +77,7 @@ pub const METHOD: Method = Method {
             tau: srd.tau,
             delta: sep.delta as f32,
             slots: sep.trains,
+            sep: sep.enabled,
             ssr: ssr.enabled.then_some(ssr),
         })
     },
@@ -86,11 +105,19 @@ pub struct SepOptions {
     /// Algorithm 2's cosine threshold (the paper: 0.8, for CLIP's text embeddings).
     pub delta: f64,
     pub trains: SlotRule,
+    /// SEP at all (`false`: the ablation Ours-w/oSEP). Written only when off, so the settings
+    /// of runs stored before the key read the same.
+    #[serde(skip_serializing_if = "is_true")]
+    pub enabled: bool,
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 impl Default for SepOptions {
     fn default() -> Self {
-        SepOptions { delta: 0.8, trains: SlotRule::Routed }
+        SepOptions { delta: 0.8, trains: SlotRule::Routed, enabled: true }
     }
 }
 
@@ -129,6 +156,8 @@ pub struct NbAgent {
     pub tau: f64,
     pub delta: f32,
     pub slots: SlotRule,
+    /// SEP on (`[sep] enabled`); off, the model is PerAct's and every stage trains all of it.
+    pub sep: bool,
     /// SSR's options when `[ssr] enabled`.
     pub ssr: Option<super::ssr::SsrOptions>,
 }
@@ -138,7 +167,11 @@ impl Strategy for NbAgent {
         "nbagent"
     }
     fn model(&self) -> ModelKind {
-        ModelKind::Sep
+        if self.sep {
+            ModelKind::Sep
+        } else {
+            ModelKind::Plain
+        }
     }
     fn delta(&self) -> f32 {
         self.delta
@@ -153,6 +186,9 @@ impl Strategy for NbAgent {
         self.ssr.clone()
     }
     fn trainable(&self, name: &str, stage: usize, bank: Option<&SkillBank>) -> bool {
+        if !self.sep {
+            return true;
+        }
         match Group::of(name) {
             Group::Slot(h) => {
                 super::slot_opened_in(bank, h, stage)
