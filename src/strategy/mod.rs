@@ -63,9 +63,11 @@ pub fn no_variant(_: &Setting) -> Option<String> {
 /// The method of a checked setting with its variant: `nbagent`, or `nbagent/opened`.
 pub fn run_label(setting: &Setting) -> String {
     let mut parts: Vec<String> = method(&setting.method).ok().and_then(|m| (m.variant)(setting)).into_iter().collect();
-    // a replay memory of another size than the paper's (its ablation)
+    // one of the paper's settings with a replay memory of another size than the paper's (its
+    // memory ablation); a setting of the user's own names its own memory
     let replays = for_method(setting).map(|s| s.replay()).unwrap_or(false);
-    if replays && setting.memory != crate::config::setting::DEFAULT_MEMORY_PER_SKILL {
+    let paper = crate::config::setting::PRESETS.iter().any(|p| p.0 == setting.name);
+    if replays && paper && setting.memory != crate::config::setting::DEFAULT_MEMORY_PER_SKILL {
         parts.push(format!("mem{}", setting.memory));
     }
     match parts.is_empty() {
