@@ -198,7 +198,8 @@ mod tests {
     #[cfg(feature = "cuda")]
     #[test]
     fn the_compositions_on_a_gpu_match_the_fused_cpu_kernels() {
-        match Device::new_cuda(0) {
+        // opened as `--device cuda` opens it: a missing driver is an error, not cudarc's panic
+        match crate::device::DeviceSpec::Cuda(0).open() {
             Ok(dev) => {
                 let on = On(dev, 1e-7);
                 every_composition(&on);
