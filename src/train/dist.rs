@@ -38,6 +38,8 @@ pub const ID_ENV: &str = "NBAGENT_NCCL_ID";
 
 impl Ranks {
     /// One process, no communication.
+    // the update fills the communicator field of an `nccl` build
+    #[allow(clippy::needless_update)]
     pub fn single() -> Ranks {
         Ranks { rank: 0, world: 1, ..Ranks::default() }
     }
@@ -211,6 +213,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::needless_update)]
     fn shares_split_a_batch_as_the_worker_threads_do() {
         for (b, w) in [(8, 2), (7, 3), (2, 4), (1, 1)] {
             let mut next = 0;
