@@ -18,13 +18,25 @@ pub struct Gpus {
 impl Gpus {
     /// Wait for the ranks this process started; an error names the first that failed.
     pub fn wait(mut self) -> Result<()> {
-        for (r, c) in self.children.iter_mut() {
+        let children = std::mem::take(&mut self.children);
+        for (r, mut c) in children {
             let status = c.wait()?;
             if !status.success() {
                 anyhow::bail!("--gpus: rank {r} exited with {status}");
             }
         }
         Ok(())
+    }
+}
+
+/// A launcher that fails before waiting for its ranks stops them: they would wait for it in
+/// NCCL's next collective for ever. (A launcher killed outright leaves them to the scheduler.)
+impl Drop for Gpus {
+    fn drop(&mut self) {
+        for (_, c) in self.children.iter_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
     }
 }
 
