@@ -39,6 +39,8 @@ fn keyframes_recover_every_expert_waypoint() {
             let found_in = |list: &[usize]| {
                 list.iter().any(|&j| {
                     let s = &states[j];
+                    // the keyframe may sit at the start of the next action's window (the last
+                    // step of this one is at rest only once the gripper has finished)
                     let window = action_of_step[j] == k || (j > 0 && action_of_step[j - 1] == k);
                     window
                         && (s.position - a.position).length() < 1e-3
@@ -53,17 +55,12 @@ fn keyframes_recover_every_expert_waypoint() {
                     spec.name
                 );
             }
-            let found = keys.iter().any(|&j| {
-                let s = &states[j];
-                // the keyframe may sit at the start of the next action's window (the last step
-                // of this one is at rest only once the gripper has finished)
-                let window = action_of_step[j] == k || (j > 0 && action_of_step[j - 1] == k);
-                window
-                    && (s.position - a.position).length() < 1e-3
-                    && s.rotation.angle_between(a.rotation) < 1f32.to_radians()
-                    && s.gripper_open() == a.gripper_open
-            });
-            assert!(found, "{}: waypoint {k} of {} ({a:?}) not among keyframes {keys:?}", spec.name, actions.len());
+            assert!(
+                found_in(&keys),
+                "{}: waypoint {k} of {} ({a:?}) not among keyframes {keys:?}",
+                spec.name,
+                actions.len()
+            );
         }
         assert!(
             keys.len() <= 3 * actions.len(),
