@@ -7,7 +7,8 @@
 //! and the paper's keyframe count, and the success of a perfect keyframe policy: the episode's
 //! own keyframe targets (as training pairs name them) snapped as a 32^3 voxel policy would
 //! (`quantised`, a random grid alignment per episode), replayed closed loop on the same seed,
-//! with every keyframe and with the rests left out.
+//! with every keyframe and with the rests left out; and the training pairs an episode with every
+//! keyframe and without the rests (`[train] keyframes = "no-rests"`).
 //!
 //!     cargo run --release --example keyframe_rests -- [kitchen|living_room] [episodes]
 use nbagent::config::SimConfig;
@@ -25,6 +26,8 @@ fn main() {
     println!("|---|---|---|---|---|---|---|---|---|---|");
     let voxel = 1.0 / 32.0;
     let (mut all_k, mut all_r, mut all_e) = (0usize, 0usize, 0usize);
+    // training pairs (PerAct's chains from every start frame) with every keyframe and without rests
+    let (mut pairs_all, mut pairs_kept) = (0usize, 0usize);
     for spec in suite(which) {
         let (mut keys, mut moves, mut grip, mut rests, mut actions, mut eps) = (0, 0, 0, 0, 0, 0usize);
         let (mut ok_all, mut ok_kept) = (0usize, 0usize);
@@ -36,6 +39,9 @@ fn main() {
             }
             eps += 1;
             actions += spec.episode(&cfg, s, v).map(|e| e.expert_actions().len()).unwrap_or(0);
+            pairs_all += nbagent::data::training_pairs(&ep).len();
+            let kept_keys = nbagent::data::keyframes::without_rests(&ep.states, &ep.keyframes);
+            pairs_kept += nbagent::data::training_pairs_of(&ep, &kept_keys).len();
             let mut prev = ep.states[0];
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(s);
             let offset: [f32; 3] = std::array::from_fn(|_| rng.random_range(0.0..voxel));
@@ -97,5 +103,11 @@ fn main() {
         all_k as f64 / all_e.max(1) as f64,
         all_r as f64 / all_e.max(1) as f64,
         100.0 * all_r as f64 / all_k.max(1) as f64
+    );
+    println!(
+        "training pairs an episode: {:.1} with every keyframe, {:.1} without the rests (`[train] keyframes = \"no-rests\"`, {:.1}% fewer)",
+        pairs_all as f64 / all_e.max(1) as f64,
+        pairs_kept as f64 / all_e.max(1) as f64,
+        100.0 * (1.0 - pairs_kept as f64 / pairs_all.max(1) as f64)
     );
 }
