@@ -192,3 +192,112 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
         }
     }
 }
+
+/// The six methods whose first stage is PerAct's plain training give it the same bits, and a run
+/// that takes it from another (`experiment::share`) ends with the files of a run that trained it
+/// itself, its first-stage checkpoints before the last and the record of the donor aside. A
+/// donor whose logged bits differ is not taken; one of another setting, or a method that does not
+/// share, is refused by name before anything is written.
+#[test]
+fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path();
+    let o = nbagent(
+        &[
+            "demos",
+            "--suite",
+            "kitchen",
+            "--skills",
+            "pick_up_cup,open_grill,turn_tap,close_microwave",
+            "--episodes",
+            "2",
+            "--out",
+            "data",
+        ],
+        dir,
+    );
+    assert!(o.status.success(), "{}", text(&o));
+    std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
+    let methods = ["ft", "er", "lwf", "icarl", "podnet", "m2distill"];
+    let sweep = |runs: &str, extra: &[&str]| {
+        let list = methods.join(",");
+        let mut a = vec!["sweep", "--settings", "tiny.toml", "--methods", &list, "--seeds", "0", "--runs", runs];
+        a.extend_from_slice(extra);
+        nbagent(&a, dir)
+    };
+    let o = sweep("alone", &["--no-share-first-stage"]);
+    assert!(o.status.success() && !text(&o).contains("first stage taken"), "{}", text(&o));
+    let o = sweep("shared", &["--results", "kept"]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert_eq!(t.matches("first stage taken from").count(), 5, "{t}");
+    // every method's first-stage weights and moments: one set of bits
+    let ck = |runs: &str, m: &str, f: &str| {
+        sha(&std::fs::read(dir.join(format!("{runs}/tiny-sweep-{m}-seed0/checkpoints/stage0-iter0000006/{f}")))
+            .unwrap())
+    };
+    for m in methods {
+        for f in ["model.safetensors", "optimizer.safetensors"] {
+            assert_eq!(ck("alone", m, f), ck("alone", "ft", f), "{m}: {f} of its own first stage");
+        }
+    }
+    for m in methods {
+        let run = format!("tiny-sweep-{m}-seed0");
+        let mut got = snapshot(&dir.join("shared").join(&run));
+        let mut want = snapshot(&dir.join("alone").join(&run));
+        let shared = got.remove(&PathBuf::from("first_stage.json")).is_some();
+        assert_eq!(shared, m != "ft", "{m}: the first run trains its own first stage, the others take it");
+        if shared {
+            let record = std::fs::read_to_string(dir.join(format!("kept/{run}/first_stage.json"))).unwrap();
+            assert!(record.contains("\"verified_iterations\": 3"), "{record}");
+            // the stage's checkpoints before its last are the donor's to keep
+            want.retain(|k, _| {
+                !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006")
+            });
+        }
+        let names = |m: &BTreeMap<PathBuf, String>| m.keys().cloned().collect::<Vec<_>>();
+        assert_eq!(names(&got), names(&want), "{m}: the same files");
+        for (k, v) in &want {
+            assert_eq!(&got[k], v, "{m}: {} differs", k.display());
+        }
+    }
+
+    // a donor whose bits differ (its logged loss changed) is compared and not taken
+    let bad = dir.join("tampered/tiny-sweep-er-seed0");
+    std::fs::create_dir_all(&bad).unwrap();
+    let src = dir.join("alone/tiny-sweep-er-seed0");
+    Command::new("cp").arg("-r").arg(src.join(".")).arg(&bad).status().unwrap();
+    let log = std::fs::read_to_string(bad.join("train_log.jsonl")).unwrap();
+    // the first line's loss with its last digit changed
+    let at = log.find("\"trans\"").unwrap() - 2;
+    let digit = log.as_bytes()[at];
+    let changed = format!("{}{}{}", &log[..at], if digit == b'1' { '2' } else { '1' }, &log[at + 1..]);
+    assert_ne!(changed, log);
+    std::fs::write(bad.join("train_log.jsonl"), changed).unwrap();
+    let train = |run: &str, method: &str, from: &str| {
+        nbagent(&["train", "--setting", "tiny.toml", "--method", method, "--run", run, "--first-stage-from", from], dir)
+    };
+    let o = train("tampered/ft", "ft", "tampered/tiny-sweep-er-seed0");
+    let t = text(&o);
+    assert!(o.status.success() && t.contains("first stage not taken") && t.contains("iteration 1"), "{t}");
+    assert!(!dir.join("tampered/ft/first_stage.json").exists());
+    let (got, want) = (snapshot(&dir.join("tampered/ft")), snapshot(&dir.join("alone/tiny-sweep-ft-seed0")));
+    assert_eq!(got, want, "a run that trained its own first stage");
+
+    // refused before anything is written: another setting, a method that does not share, no run
+    std::fs::write(dir.join("other.toml"), SETTING.replace("lr = 5e-4", "lr = 1e-3")).unwrap();
+    for (setting, method, from, want) in [
+        ("other.toml", "er", "alone/tiny-sweep-ft-seed0", "differs in [\"train\"]"),
+        ("tiny.toml", "nbagent", "alone/tiny-sweep-ft-seed0", "not shared"),
+        ("tiny.toml", "er", "alone/none", "not a run directory"),
+    ] {
+        let o = nbagent(
+            &["train", "--setting", setting, "--method", method, "--run", "refused", "--first-stage-from", from],
+            dir,
+        );
+        let t = text(&o);
+        assert_eq!(o.status.code(), Some(2), "{t}");
+        assert!(t.contains("--first-stage-from") && t.contains(want), "{want}: {t}");
+        assert!(!dir.join("refused").exists(), "nothing written");
+    }
+}

@@ -7,7 +7,7 @@
 
 use super::train::{build_setting, default_run_dir, record_missing};
 use crate::eval::report::Results;
-use crate::experiment::{run as train, RunOptions};
+use crate::experiment::{run as train, share, RunOptions};
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use std::path::{Path, PathBuf};
@@ -55,6 +55,11 @@ pub struct SweepArgs {
     /// Print the runs and their state (finished, resumable, new) and stop.
     #[arg(long)]
     pub dry_run: bool,
+    /// Train every run's first stage itself. By default a run of FT, ER, LwF, iCaRL, PODNet or
+    /// M2Distill takes it from a finished run of one of them beside it (same setting and seed),
+    /// once its own first iterations have given the same bits (docs/experiments.md).
+    #[arg(long)]
+    pub no_share_first_stage: bool,
     /// Stop each run after this many iterations in this process, as if killed (tests of resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
@@ -185,6 +190,7 @@ pub const SMALL_FILES: &[&str] = &[
     "provenance.json",
     "memory.json",
     "train_log.jsonl",
+    crate::experiment::share::FILE,
 ];
 
 /// Copy a finished run's small files to `<to>/<run name>/` (each file written atomically).
@@ -200,6 +206,17 @@ pub fn keep_small_files(run: &Path, to: &Path) -> Result<PathBuf> {
         }
     }
     Ok(dest)
+}
+
+/// Has the run in `dir` not yet trained past the iterations a shared first stage compares?
+fn at_start(dir: &Path, setting: &crate::config::Setting) -> bool {
+    let Some(v) = share::verify_iterations(setting) else { return false };
+    match crate::train::checkpoint::latest(dir) {
+        Ok(None) => true,
+        Ok(Some(ck)) => crate::train::checkpoint::read_state(&ck)
+            .is_ok_and(|st| st.stage == 0 && st.iteration < v && !st.stage_done),
+        Err(_) => false,
+    }
 }
 
 /// One line of a finished run: its metrics.
@@ -289,6 +306,10 @@ pub fn run(a: SweepArgs) -> Result<i32> {
         let t0 = Instant::now();
         let one = || -> Result<bool> {
             record_missing(&p.setting, &a.data, a.threads)?;
+            let donor = match a.no_share_first_stage || !at_start(&p.dir, &p.setting) {
+                true => None,
+                false => share::find(&p.dir, &p.setting, a.threads, true, &label),
+            };
             let opts = RunOptions {
                 data: a.data.clone(),
                 run_dir: p.dir.clone(),
@@ -301,6 +322,7 @@ pub fn run(a: SweepArgs) -> Result<i32> {
                 sim: sim.clone(),
                 evaluate: true,
                 ranks: crate::train::dist::Ranks::single(),
+                first_stage_from: donor,
             };
             Ok(train(&p.setting, &opts)?.finished)
         };
@@ -368,6 +390,7 @@ mod tests {
             eval_episodes: None,
             results: None,
             dry_run: true,
+            no_share_first_stage: false,
             stop_after: None,
         }
     }

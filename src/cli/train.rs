@@ -2,7 +2,7 @@
 
 use crate::config::Setting;
 use crate::experiment::{run as train, RunOptions};
-use anyhow::Result;
+use anyhow::{Context, Result};
 use clap::Args;
 use std::path::PathBuf;
 
@@ -56,6 +56,10 @@ pub struct TrainArgs {
     /// Stop after this many iterations as if killed (to test --resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
+    /// Take the first stage from this finished run (FT, ER, LwF, iCaRL, PODNet or M2Distill, the
+    /// same setting and seed) once this run's own first iterations have given the same bits.
+    #[arg(long)]
+    pub first_stage_from: Option<PathBuf>,
     /// Data parallel over this many GPUs, one process each (ranks on cuda:0 .. cuda:N-1,
     /// gradients all-reduced through NCCL); needs `--device cuda` and a `--features nccl` build.
     #[arg(long, default_value_t = 1)]
@@ -151,6 +155,16 @@ pub fn run(a: TrainArgs) -> Result<i32> {
     if !a.no_record && a.rank.is_none() {
         record_missing(&setting, &a.data, a.threads)?;
     }
+    let donor = match &a.first_stage_from {
+        Some(_) if a.gpus > 1 || a.rank.is_some() => {
+            anyhow::bail!("--first-stage-from: one process only (not with --gpus {})", a.gpus)
+        }
+        Some(d) => Some(
+            crate::experiment::share::check(d, &setting, a.threads, !a.no_eval)
+                .with_context(|| format!("--first-stage-from {}", d.display()))?,
+        ),
+        None => None,
+    };
     let gpus = super::gpus::start(a.gpus, a.rank, &run_dir)?;
     let opts = RunOptions {
         data: a.data.clone(),
@@ -164,6 +178,7 @@ pub fn run(a: TrainArgs) -> Result<i32> {
         sim,
         evaluate: !a.no_eval && gpus.ranks.rank == 0,
         ranks: gpus.ranks.clone(),
+        first_stage_from: donor,
     };
     let summary = train(&setting, &opts)?;
     gpus.wait()?;

@@ -18,6 +18,7 @@
 //! gives the same bits as a run that was never stopped (same thread count and CPU).
 
 pub mod results;
+pub mod share;
 mod stage;
 mod start;
 
@@ -50,6 +51,9 @@ pub struct RunOptions {
     pub evaluate: bool,
     /// This process's place in a data-parallel run (`--gpus`); one process by default.
     pub ranks: crate::train::dist::Ranks,
+    /// A run to take the first stage from, once this run's own first iterations have given its
+    /// bits (`share`); ignored by a run past its first stage's first iterations.
+    pub first_stage_from: Option<share::Donor>,
 }
 
 /// What a finished (or stopped) run reports.
@@ -65,10 +69,26 @@ pub fn run(setting: &Setting, opts: &RunOptions) -> Result<RunSummary> {
     let mut run = start::Run::open(setting, opts)?;
     // every skill's training demos, loaded once for the whole run
     let mut cache = BTreeMap::new();
+    let mut donor = opts.first_stage_from.clone();
     while run.state.stage < setting.stages.len() {
         let m = run.state.stage;
         let mut stage = stage::prepare(&mut run, &mut cache, m)?;
         run.start_once()?;
+        if let (0, Some(d), Some(v)) = (m, donor.take(), share::verify_iterations(setting)) {
+            if run.state.iteration < v && !run.state.stage_done {
+                run.pause_at = Some(v);
+                stage::train(&mut run, &mut stage, &cache, m)?;
+                run.pause_at = None;
+                if run.state.iteration < v {
+                    // stopped (`stop_after`) before the comparison
+                    return Ok(RunSummary { finished: false, stages: run.summaries });
+                }
+                if share::adopt(&mut run, &d, v)? {
+                    // the run now stands where one killed after the stage's last iteration would
+                    continue;
+                }
+            }
+        }
         if !stage::train(&mut run, &mut stage, &cache, m)? {
             return Ok(RunSummary { finished: false, stages: run.summaries });
         }

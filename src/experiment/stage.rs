@@ -267,7 +267,9 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
     let mut window = Instant::now();
     let mut window_iters = 0u64;
     while run.state.iteration < st.iterations {
-        if opts.stop_after.is_some_and(|n| run.done_this_process >= n) {
+        if opts.stop_after.is_some_and(|n| run.done_this_process >= n)
+            || run.pause_at.is_some_and(|p| run.state.iteration >= p)
+        {
             progress.bar.abandon();
             return Ok(false);
         }

@@ -43,6 +43,8 @@ pub struct Run<'a> {
     pub done_this_process: u64,
     /// The log's cut-back point, until the deferred start has happened.
     pending_start: Option<(usize, u64)>,
+    /// Stop the stage's loop at this iteration (a shared first stage's comparison).
+    pub pause_at: Option<u64>,
 }
 
 /// The keys in which the run directory's stored setting (read as that run trained it,
@@ -210,6 +212,7 @@ impl<'a> Run<'a> {
             done_this_process: 0,
             // a new run, or one killed before its first checkpoint: from zero, and so is its log
             pending_start: Some((0, 0)),
+            pause_at: None,
         };
         if let (true, Some(dir)) = (opts.resume, &latest) {
             run.resume_from(dir)?;
@@ -218,7 +221,7 @@ impl<'a> Run<'a> {
     }
 
     /// The weights, bank and progress of checkpoint `dir`.
-    fn resume_from(&mut self, dir: &Path) -> Result<()> {
+    pub(super) fn resume_from(&mut self, dir: &Path) -> Result<()> {
         self.state = checkpoint::load_policy(dir, &mut self.policy)?;
         let get = |k: &str| self.state.extra.get(k).cloned().unwrap_or(serde_json::Value::Null);
         self.summaries = serde_json::from_value(get("stages")).unwrap_or_default();

@@ -22,6 +22,9 @@ impl Strategy for ExperienceReplay {
     fn name(&self) -> &'static str {
         "er"
     }
+    fn shares_first_stage(&self) -> bool {
+        true
+    }
     fn replay(&self) -> bool {
         true
     }

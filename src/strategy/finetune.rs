@@ -19,4 +19,7 @@ impl Strategy for FineTuning {
     fn name(&self) -> &'static str {
         "ft"
     }
+    fn shares_first_stage(&self) -> bool {
+        true
+    }
 }

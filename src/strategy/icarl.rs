@@ -61,6 +61,9 @@ impl Strategy for Icarl {
     fn name(&self) -> &'static str {
         "icarl"
     }
+    fn shares_first_stage(&self) -> bool {
+        true
+    }
     fn replay(&self) -> bool {
         true
     }

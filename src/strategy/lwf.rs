@@ -55,6 +55,9 @@ impl Strategy for Lwf {
     fn name(&self) -> &'static str {
         "lwf"
     }
+    fn shares_first_stage(&self) -> bool {
+        true
+    }
     fn replay(&self) -> bool {
         true
     }

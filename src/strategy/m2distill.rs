@@ -90,6 +90,9 @@ impl Strategy for M2Distill {
     fn name(&self) -> &'static str {
         "m2distill"
     }
+    fn shares_first_stage(&self) -> bool {
+        true
+    }
     fn replay(&self) -> bool {
         true
     }

@@ -192,6 +192,14 @@ pub trait Strategy: Send + Sync {
     fn herding(&self) -> bool {
         false
     }
+    /// Its first stage is PerAct's plain training: the plain model, every variable training, the
+    /// cross-entropy alone (no memory and no previous model exist yet, and nothing else is added).
+    /// For one setting and seed all such methods give that stage the same bits, so a run can take
+    /// it from another's (`experiment::share`; `tests/sweep.rs` checks the bits of every method
+    /// that says so).
+    fn shares_first_stage(&self) -> bool {
+        false
+    }
     /// Does a chunk with these samples (`true`: from the memory) need the teacher's outputs?
     /// Default: where it holds memory samples (the teacher's forward is skipped elsewhere).
     fn distils(&self, memory: &[bool]) -> bool {

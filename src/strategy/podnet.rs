@@ -143,6 +143,9 @@ impl Strategy for PodNet {
     fn name(&self) -> &'static str {
         "podnet"
     }
+    fn shares_first_stage(&self) -> bool {
+        true
+    }
     fn replay(&self) -> bool {
         true
     }

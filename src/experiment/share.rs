@@ -1,0 +1,378 @@
+//! A first stage shared between runs. Six methods train their first stage exactly as PerAct would:
+//! FT, ER, LwF, iCaRL, PODNet and M2Distill have no replay memory yet, no previous model to
+//! distil from, the plain model and the cross-entropy alone ([`Strategy::shares_first_stage`]).
+//! For one setting and seed their first-stage weights and LAMB moments are the same bits
+//! (`tests/sweep.rs` checks all six on the tiny model; on kitchen-5-1 seed 0 the stage-1
+//! checkpoints of ER, PODNet, M2Distill and iCaRL have the same md5). Class-incremental
+//! benchmarks share the base stage between methods for this reason; here a run of such a method
+//! takes it from another run instead of training it again, which saves 6,000 of kitchen-5-1's
+//! 16,000 iterations a run.
+//!
+//! The bits are not taken on trust. The donor must be a run of the same setting (every key but
+//! the method and the methods' tables), of a method that shares its first stage, with that stage
+//! finished and evaluated, trained on the same SIMD level, thread count and device. The recipient
+//! then trains its own first [`verify_iterations`] iterations and compares every logged loss term,
+//! learning rate and gradient norm with the donor's log, exactly; only if all agree does it copy
+//! the donor's final first-stage checkpoint and log. (Another commit that gives other bits is
+//! caught here.) Its run directory is then exactly that of a run killed after the first stage's
+//! last iteration, before its evaluation: the stage is evaluated again by this run (about 2 of
+//! kitchen-5-1's ~20 minutes of evaluation), so the evaluation, the simulator and the test
+//! episodes are this run's own. `first_stage.json` records the donor, and `provenance.json` lists
+//! the processes that trained the donor's first stage before this run's own.
+
+use super::start::Run;
+use crate::config::setting::Setting;
+use crate::provenance::Provenance;
+use crate::train::checkpoint;
+use crate::train::step::LogLine;
+use anyhow::{bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// The file in a run directory that names the run its first stage came from.
+pub const FILE: &str = "first_stage.json";
+
+/// What `first_stage.json` holds.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
+pub struct Record {
+    /// The donor's run directory, as it was given.
+    pub from: PathBuf,
+    pub method: String,
+    /// The donor's checkpoint that was copied.
+    pub checkpoint: String,
+    /// Iterations this run trained itself and found equal to the donor's, term by term.
+    pub verified_iterations: u64,
+}
+
+/// A run that can give `setting` its first stage.
+#[derive(Debug, Clone)]
+pub struct Donor {
+    pub dir: PathBuf,
+    pub method: String,
+    /// Its final first-stage checkpoint.
+    pub checkpoint: PathBuf,
+    pub provenance: Vec<Provenance>,
+}
+
+/// The iterations a recipient trains itself before it compares: the first multiple of the
+/// setting's `log_every` at or above 20, at most half the first stage; `None` when that leaves
+/// no logged line (nothing to compare, so nothing is shared).
+pub fn verify_iterations(setting: &Setting) -> Option<u64> {
+    let every = setting.train.log_every.max(1);
+    let n = setting.stages.first()?.iterations;
+    let v = 20u64.div_ceil(every) * every;
+    let v = v.min(n / 2 / every * every);
+    (v >= every && v < n).then_some(v)
+}
+
+/// The setting as JSON without what does not reach the first stage of a method that shares it:
+/// the method and every method's table.
+fn first_stage_part(setting: &Setting) -> Result<serde_json::Map<String, serde_json::Value>> {
+    let tables: Vec<&str> = crate::strategy::METHODS.iter().flat_map(|m| m.options.iter().map(|o| o.0)).collect();
+    let serde_json::Value::Object(mut o) = serde_json::to_value(setting)? else { bail!("a setting is a JSON object") };
+    o.retain(|k, _| k != "method" && !tables.contains(&k.as_str()));
+    Ok(o)
+}
+
+fn read_log(dir: &Path) -> Result<Vec<LogLine>> {
+    let p = dir.join("train_log.jsonl");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    text.lines()
+        .filter(|l| !l.trim().is_empty())
+        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: not a log line: {l}", p.display())))
+        .collect()
+}
+
+/// Can run `dir` give `setting` its first stage, trained on `threads` threads here? The donor, or
+/// an error naming what stands in the way.
+pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> Result<Donor> {
+    let own = crate::strategy::for_method(setting)?;
+    if !own.shares_first_stage() {
+        bail!(
+            "--method {}: its first stage is not PerAct's plain training, so it is not shared ({})",
+            setting.method,
+            sharers()
+        );
+    }
+    if verify_iterations(setting).is_none() {
+        bail!(
+            "the first stage of {} has {} iterations: too few to check a donor's bits against (log_every = {})",
+            setting.name,
+            setting.stages[0].iterations,
+            setting.train.log_every
+        );
+    }
+    let path = dir.join("setting.json");
+    let text = std::fs::read_to_string(&path).with_context(|| format!("{} is not a run directory", dir.display()))?;
+    let stored = crate::strategy::stored_setting(&text, &crate::config::Source(path.clone()))?;
+    let theirs = crate::strategy::for_method(&stored)?;
+    if !theirs.shares_first_stage() {
+        bail!("{} is a run of {}, whose first stage is not shared ({})", dir.display(), stored.method, sharers());
+    }
+    let (a, b) = (first_stage_part(&stored)?, first_stage_part(setting)?);
+    let mut keys: Vec<&String> = b.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
+    keys.extend(a.keys().filter(|k| !b.contains_key(*k)));
+    if !keys.is_empty() {
+        bail!("{} is a run of another setting (differs in {keys:?}; see its setting.json)", dir.display());
+    }
+    let n = setting.stages[0].iterations;
+    let ck = checkpoint::stage_dir(dir, 0, n);
+    let st = checkpoint::read_state(&ck)
+        .with_context(|| format!("{} has not finished its first stage ({} iterations)", dir.display(), n))?;
+    let evals = st.extra.get("evals").and_then(|e| e.as_array()).map_or(0, |e| e.len());
+    if st.stage != 0 || st.iteration != n || !st.stage_done || (evaluate && evals == 0) {
+        bail!("{}: {} is not a finished, evaluated first stage", dir.display(), ck.display());
+    }
+    let ppath = dir.join("provenance.json");
+    let ptext = std::fs::read_to_string(&ppath).with_context(|| format!("cannot read {}", ppath.display()))?;
+    let provenance: Vec<Provenance> =
+        serde_json::from_str(&ptext).with_context(|| format!("{}: not a provenance list", ppath.display()))?;
+    let here = Provenance::current(threads);
+    if let Some(p) = provenance.iter().find(|p| !p.same_bits(&here)) {
+        bail!(
+            "{} was trained as {} ({}), this is {} ({}): other kernels or another thread count give other bits",
+            dir.display(),
+            p.describe(),
+            p.device,
+            here.describe(),
+            here.device
+        );
+    }
+    let logged = read_log(dir)?.into_iter().filter(|l| l.stage == 0).count() as u64;
+    if logged < n / setting.train.log_every.max(1) {
+        bail!("{}: its log holds {logged} lines of the first stage, fewer than its {n} iterations give", dir.display());
+    }
+    Ok(Donor { dir: dir.to_path_buf(), method: stored.method, checkpoint: ck, provenance })
+}
+
+fn sharers() -> String {
+    let names: Vec<&str> = crate::strategy::METHODS
+        .iter()
+        .filter(|m| {
+            // a method's default options decide whether it shares (none of them has an option that changes it)
+            let s = crate::config::setting::PRESETS.iter().find(|p| p.0 == "kitchen-5-1").map(|p| p.1);
+            s.and_then(|t| Setting::from_toml(t, Path::new("kitchen-5-1")).ok())
+                .map(|mut s| {
+                    s.method = m.name.to_string();
+                    let ok = crate::strategy::check_setting(&mut s, &crate::config::Source(PathBuf::new())).is_ok();
+                    ok && (m.build)(&s).shares_first_stage()
+                })
+                .unwrap_or(false)
+        })
+        .map(|m| m.name)
+        .collect();
+    format!("those that are: {}", names.join(", "))
+}
+
+/// A donor for the run of `setting` in `own` among the other run directories beside it: the first
+/// in name order that [`check`] accepts. Candidates of the same setting name and seed that it
+/// refuses are reported with the reason.
+pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label: &str) -> Option<Donor> {
+    if !crate::strategy::for_method(setting).is_ok_and(|s| s.shares_first_stage())
+        || verify_iterations(setting).is_none()
+    {
+        return None;
+    }
+    let root = own.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let mut dirs: Vec<PathBuf> = std::fs::read_dir(root)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .filter(|p| p.join("setting.json").is_file())
+        .collect();
+    dirs.sort();
+    for d in dirs.iter().filter(|d| d.file_name() != own.file_name()) {
+        let same = std::fs::read_to_string(d.join("setting.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .is_some_and(|v| v["name"] == setting.name.as_str() && v["seed"] == setting.seed);
+        if !same {
+            continue;
+        }
+        match check(d, setting, threads, evaluate) {
+            Ok(donor) => return Some(donor),
+            // not a candidate: a method that does not share, or a first stage still training
+            Err(e) if e.to_string().contains("not shared") || e.to_string().contains("not finished") => {}
+            Err(e) => eprintln!("{label}not sharing the first stage of {}: {e:#}", d.display()),
+        }
+    }
+    None
+}
+
+/// The first stage's lines of a run's log up to iteration `v`, as text without the it/s (the
+/// last field): compared as written, so that two values differ if their bits do.
+fn logged_bits(dir: &Path, v: u64) -> Result<Vec<String>> {
+    let p = dir.join("train_log.jsonl");
+    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
+    let mut out = Vec::new();
+    for l in text.lines().filter(|l| !l.trim().is_empty()) {
+        let x: LogLine = serde_json::from_str(l).with_context(|| format!("{}: not a log line: {l}", p.display()))?;
+        if x.stage == 0 && x.iter <= v {
+            let cut = l.find(",\"it_s\"").with_context(|| format!("{}: a log line without it_s: {l}", p.display()))?;
+            out.push(l[..cut].to_string());
+        }
+    }
+    Ok(out)
+}
+
+/// Compare this run's log of its first `v` iterations with the donor's, every field but it/s.
+fn compare_logs(donor: &Donor, run_dir: &Path, v: u64) -> Result<()> {
+    let (ours, theirs) = (logged_bits(run_dir, v)?, logged_bits(&donor.dir, v)?);
+    if ours.is_empty() || ours.len() != theirs.len() {
+        bail!("{} logged lines of the first {v} iterations here, {} in the donor", ours.len(), theirs.len());
+    }
+    for (a, b) in ours.iter().zip(&theirs) {
+        if a != b {
+            let it = serde_json::from_str::<serde_json::Value>(&format!("{a}}}"))
+                .map(|l| l["iter"].clone())
+                .unwrap_or_default();
+            bail!("at iteration {it} the log differs: here {a}}}, in the donor {b}}}");
+        }
+    }
+    Ok(())
+}
+
+/// Copy directory `from` to `to` under a temporary name, then rename it into place.
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    let name = to.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = to.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    for e in std::fs::read_dir(from).with_context(|| format!("cannot read {}", from.display()))? {
+        let e = e?;
+        std::fs::copy(e.path(), tmp.join(e.file_name()))
+            .with_context(|| format!("cannot copy {}", e.path().display()))?;
+    }
+    if to.exists() {
+        std::fs::remove_dir_all(to)?;
+    }
+    std::fs::rename(&tmp, to)?;
+    Ok(())
+}
+
+/// Take the donor's first stage into `run`, whose log holds its own first `v` iterations: compare
+/// them, and if they agree make the run directory that of a run killed after the first stage's
+/// last iteration (the donor's checkpoint and log, this run's method), which `run` then resumes.
+/// `Ok(false)`, with nothing changed, when the bits differ.
+pub fn adopt(run: &mut Run, donor: &Donor, v: u64) -> Result<bool> {
+    let root = run.opts.run_dir.clone();
+    if let Err(why) = compare_logs(donor, &root, v) {
+        eprintln!("{}first stage not taken from {}: {why:#}; training it here", run.opts.label, donor.dir.display());
+        return Ok(false);
+    }
+    let n = run.setting.stages[0].iterations;
+    let to = checkpoint::stage_dir(&root, 0, n);
+    copy_dir(&donor.checkpoint, &to)?;
+    // the state of a run killed before the stage's evaluation: the donor's stage summary, no
+    // evaluation yet (this run evaluates the stage itself), this run's method
+    let mut st = checkpoint::read_state(&to)?;
+    st.method = run.setting.method.clone();
+    st.stage_done = false;
+    let get = |k: &str| st.extra.get(k).cloned().unwrap_or(serde_json::Value::Null);
+    st.extra = serde_json::json!({
+        "stages": get("stages"),
+        "evals": [],
+        "owners": get("owners"),
+        "eval_seconds": 0.0,
+    });
+    checkpoint::update_state(&to, &st)?;
+    // the donor's log of the stage (its first v lines are this run's, bit for bit)
+    let text = std::fs::read_to_string(donor.dir.join("train_log.jsonl"))?;
+    let lines: Vec<&str> = text
+        .lines()
+        .filter(|l| serde_json::from_str::<LogLine>(l).is_ok_and(|x| x.stage == 0 && x.iter <= n))
+        .collect();
+    crate::util::write_atomic(&root.join("train_log.jsonl"), format!("{}\n", lines.join("\n")).as_bytes())?;
+    let record = Record {
+        from: donor.dir.clone(),
+        method: donor.method.clone(),
+        checkpoint: checkpoint::dir_name(0, n),
+        verified_iterations: v,
+    };
+    crate::util::write_atomic(&root.join(FILE), &serde_json::to_vec_pretty(&record)?)?;
+    // who computed these bits: the donor's processes, then this run's
+    let mut provenance: Vec<Provenance> = donor.provenance.clone();
+    for p in &run.provenance {
+        if !provenance.contains(p) {
+            provenance.push(p.clone());
+        }
+    }
+    run.provenance = provenance;
+    crate::util::write_atomic(&root.join("provenance.json"), &serde_json::to_vec_pretty(&run.provenance)?)?;
+    crate::util::write_atomic(&root.join("checkpoints").join("LATEST"), checkpoint::dir_name(0, n).as_bytes())?;
+    // this run's own checkpoints of the iterations it trained to compare are the donor's bits too
+    for e in std::fs::read_dir(root.join("checkpoints"))?.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        if name.starts_with("stage0-") && name != checkpoint::dir_name(0, n) {
+            std::fs::remove_dir_all(e.path())?;
+        }
+    }
+    eprintln!(
+        "{}first stage taken from {} ({}): its first {v} iterations gave the same bits here",
+        run.opts.label,
+        donor.dir.display(),
+        donor.method
+    );
+    run.resume_from(&to)?;
+    Ok(true)
+}
+
+/// The donor a run directory's first stage came from, if any.
+pub fn record_of(run_dir: &Path) -> Option<Record> {
+    let text = std::fs::read_to_string(run_dir.join(FILE)).ok()?;
+    serde_json::from_str(&text).ok()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn preset(name: &str) -> Setting {
+        let t = crate::config::setting::PRESETS.iter().find(|p| p.0 == name).unwrap().1;
+        let mut s = Setting::from_toml(t, Path::new(name)).unwrap();
+        crate::strategy::check_setting(&mut s, &crate::config::Source(PathBuf::from(name))).unwrap();
+        s
+    }
+
+    /// 20 iterations at kitchen-5-1's log_every of 10; a short stage compares half of itself; a
+    /// stage with no logged line in its first half shares nothing.
+    #[test]
+    fn the_iterations_checked_follow_the_log() {
+        let mut s = preset("kitchen-5-1");
+        assert_eq!(verify_iterations(&s), Some(20));
+        s.train.log_every = 1;
+        s.stages[0].iterations = 6;
+        assert_eq!(verify_iterations(&s), Some(3));
+        s.train.log_every = 7;
+        s.stages[0].iterations = 30;
+        assert_eq!(verify_iterations(&s), Some(14));
+        s.train.log_every = 10;
+        assert_eq!(verify_iterations(&s), Some(10));
+        s.stages[0].iterations = 15;
+        assert_eq!(verify_iterations(&s), None);
+    }
+
+    /// The methods that say they share: the six without a first-stage difference from PerAct.
+    #[test]
+    fn six_methods_share_their_first_stage() {
+        let s = preset("kitchen-5-1");
+        let names: Vec<&str> = crate::strategy::METHODS
+            .iter()
+            .filter(|m| m.name != "joint" && m.name != "gnfactor")
+            .filter(|m| {
+                let mut t = s.clone();
+                t.method = m.name.to_string();
+                (m.build)(&t).shares_first_stage()
+            })
+            .map(|m| m.name)
+            .collect();
+        assert_eq!(names, ["ft", "er", "lwf", "icarl", "podnet", "m2distill"]);
+        assert!(sharers().ends_with("ft, er, lwf, icarl, podnet, m2distill"), "{}", sharers());
+        // what reaches the first stage: not the method, not the methods' tables
+        let mut lwf = s.clone();
+        lwf.method = "lwf".into();
+        assert_eq!(first_stage_part(&lwf).unwrap(), first_stage_part(&s).unwrap());
+        let mut other = s.clone();
+        other.train.lr = 1e-3;
+        assert_ne!(first_stage_part(&other).unwrap(), first_stage_part(&s).unwrap());
+    }
+}
