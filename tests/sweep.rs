@@ -262,6 +262,43 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
         }
     }
 
+    // NBAgent's SRD variant takes the shipped run's first stage; ER with another memory size takes
+    // FT's (neither reads the memory before the second stage)
+    std::fs::write(dir.join("no-srd.toml"), format!("{SETTING}\n[srd]\nlambda = 0.0\n")).unwrap();
+    std::fs::write(dir.join("mem2.toml"), SETTING.replace("memory = 1", "memory = 2")).unwrap();
+    for (runs, share) in [("nb-alone", false), ("nb-shared", true)] {
+        let mut a = vec!["sweep", "--settings", "tiny.toml,no-srd.toml", "--methods", "nbagent", "--runs", runs];
+        if !share {
+            a.push("--no-share-first-stage");
+        }
+        let o = nbagent(&a, dir);
+        assert!(o.status.success(), "{}", text(&o));
+        let taken = text(&o).matches("first stage taken from").count();
+        assert_eq!(taken, if runs == "nb-shared" { 1 } else { 0 }, "{}", text(&o));
+    }
+    for (alone, shared) in [
+        ("nb-alone/tiny-sweep-nbagent-no-srd-seed0", "nb-shared/tiny-sweep-nbagent-no-srd-seed0"),
+        ("mem2-alone", "mem2-shared"),
+    ] {
+        if alone == "mem2-alone" {
+            let train = |run: &str, from: Option<&str>| {
+                let mut a = vec!["train", "--setting", "mem2.toml", "--method", "er", "--run", run];
+                a.extend(from.iter().flat_map(|f| ["--first-stage-from", *f]));
+                let o = nbagent(&a, dir);
+                assert!(o.status.success(), "{}", text(&o));
+                o
+            };
+            train(alone, None);
+            let o = train(shared, Some("alone/tiny-sweep-ft-seed0"));
+            assert!(text(&o).contains("first stage taken from"), "{}", text(&o));
+        }
+        let mut got = snapshot(&dir.join(shared));
+        let mut want = snapshot(&dir.join(alone));
+        assert!(got.remove(&PathBuf::from("first_stage.json")).is_some(), "{shared}");
+        want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
+        assert_eq!(got, want, "{shared}: the files of {alone}");
+    }
+
     // a donor whose bits differ (its logged loss changed) is compared and not taken
     let bad = dir.join("tampered/tiny-sweep-er-seed0");
     std::fs::create_dir_all(&bad).unwrap();
@@ -288,7 +325,8 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     std::fs::write(dir.join("other.toml"), SETTING.replace("lr = 5e-4", "lr = 1e-3")).unwrap();
     for (setting, method, from, want) in [
         ("other.toml", "er", "alone/tiny-sweep-ft-seed0", "differs in [\"train\"]"),
-        ("tiny.toml", "nbagent", "alone/tiny-sweep-ft-seed0", "not shared"),
+        ("tiny.toml", "nbagent", "alone/tiny-sweep-ft-seed0", "not shared with this one's"),
+        ("tiny.toml", "clora", "alone/tiny-sweep-ft-seed0", "its first stage is not shared"),
         ("tiny.toml", "er", "alone/none", "not a run directory"),
     ] {
         let o = nbagent(

@@ -1,16 +1,18 @@
 //! A first stage shared between runs. Six methods train their first stage exactly as PerAct would:
 //! FT, ER, LwF, iCaRL, PODNet and M2Distill have no replay memory yet, no previous model to
-//! distil from, the plain model and the cross-entropy alone ([`Strategy::shares_first_stage`]).
-//! For one setting and seed their first-stage weights and LAMB moments are the same bits
-//! (`tests/sweep.rs` checks all six on the tiny model; on kitchen-5-1 seed 0 the stage-1
-//! checkpoints of ER, PODNet, M2Distill and iCaRL have the same md5). Class-incremental
-//! benchmarks share the base stage between methods for this reason; here a run of such a method
-//! takes it from another run instead of training it again, which saves 6,000 of kitchen-5-1's
-//! 16,000 iterations a run.
+//! distil from, the plain model and the cross-entropy alone. For one setting and seed their
+//! first-stage weights and LAMB moments are the same bits (`tests/sweep.rs` checks all six on the
+//! tiny model; on kitchen-5-1 seed 0 the stage-1 checkpoints of ER, PODNet, M2Distill and iCaRL
+//! have the same md5). Likewise NBAgent's variants that differ only in SRD or the memory size
+//! (the ablations `no-srd`, `lambda2-v`, `memN`) train the first stage of the shipped run.
+//! [`Strategy::first_stage`] gives each method's key. Class-incremental benchmarks share the base
+//! stage between methods for this reason; here a run takes it from another run with its key
+//! instead of training it again, which saves 6,000 of kitchen-5-1's 16,000 iterations a run.
 //!
 //! The bits are not taken on trust. The donor must be a run of the same setting (every key but
-//! the method and the methods' tables), of a method that shares its first stage, with that stage
-//! finished and evaluated, trained on the same SIMD level, thread count and device. The recipient
+//! the method, the methods' tables and the memory size), of a method with the same first-stage
+//! key, with that stage finished and evaluated, trained on the same SIMD level, thread count and
+//! device. The recipient
 //! then trains its own first [`verify_iterations`] iterations and compares every logged loss term,
 //! learning rate and gradient norm with the donor's log, exactly; only if all agree does it copy
 //! the donor's final first-stage checkpoint and log. (Another commit that gives other bits is
@@ -23,6 +25,8 @@
 use super::start::Run;
 use crate::config::setting::Setting;
 use crate::provenance::Provenance;
+#[cfg(doc)]
+use crate::strategy::Strategy;
 use crate::train::checkpoint;
 use crate::train::step::LogLine;
 use anyhow::{bail, Context, Result};
@@ -64,12 +68,13 @@ pub fn verify_iterations(setting: &Setting) -> Option<u64> {
     (v >= every && v < n).then_some(v)
 }
 
-/// The setting as JSON without what does not reach the first stage of a method that shares it:
-/// the method and every method's table.
+/// The setting as JSON without what does not reach a first stage beyond the method's key: the
+/// method, every method's table (what of them does is in the key) and the memory size (read from
+/// the second stage on).
 fn first_stage_part(setting: &Setting) -> Result<serde_json::Map<String, serde_json::Value>> {
     let tables: Vec<&str> = crate::strategy::METHODS.iter().flat_map(|m| m.options.iter().map(|o| o.0)).collect();
     let serde_json::Value::Object(mut o) = serde_json::to_value(setting)? else { bail!("a setting is a JSON object") };
-    o.retain(|k, _| k != "method" && !tables.contains(&k.as_str()));
+    o.retain(|k, _| k != "method" && k != "memory" && !tables.contains(&k.as_str()));
     Ok(o)
 }
 
@@ -85,14 +90,9 @@ fn read_log(dir: &Path) -> Result<Vec<LogLine>> {
 /// Can run `dir` give `setting` its first stage, trained on `threads` threads here? The donor, or
 /// an error naming what stands in the way.
 pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> Result<Donor> {
-    let own = crate::strategy::for_method(setting)?;
-    if !own.shares_first_stage() {
-        bail!(
-            "--method {}: its first stage is not PerAct's plain training, so it is not shared ({})",
-            setting.method,
-            sharers()
-        );
-    }
+    let Some(key) = crate::strategy::for_method(setting)?.first_stage() else {
+        bail!("--method {}: its first stage is not shared ({})", setting.method, sharers());
+    };
     if verify_iterations(setting).is_none() {
         bail!(
             "the first stage of {} has {} iterations: too few to check a donor's bits against (log_every = {})",
@@ -104,9 +104,17 @@ pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> R
     let path = dir.join("setting.json");
     let text = std::fs::read_to_string(&path).with_context(|| format!("{} is not a run directory", dir.display()))?;
     let stored = crate::strategy::stored_setting(&text, &crate::config::Source(path.clone()))?;
-    let theirs = crate::strategy::for_method(&stored)?;
-    if !theirs.shares_first_stage() {
-        bail!("{} is a run of {}, whose first stage is not shared ({})", dir.display(), stored.method, sharers());
+    match crate::strategy::for_method(&stored)?.first_stage() {
+        None => {
+            bail!("{} is a run of {}, whose first stage is not shared ({})", dir.display(), stored.method, sharers())
+        }
+        Some(k) if k != key => bail!(
+            "{} is a run of {} ({}), whose first stage is not shared with this one's ({key})",
+            dir.display(),
+            crate::strategy::run_label(&stored),
+            k
+        ),
+        Some(_) => {}
     }
     let (a, b) = (first_stage_part(&stored)?, first_stage_part(setting)?);
     let mut keys: Vec<&String> = b.keys().filter(|k| a.get(*k) != b.get(*k)).collect();
@@ -144,30 +152,30 @@ pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> R
     Ok(Donor { dir: dir.to_path_buf(), method: stored.method, checkpoint: ck, provenance })
 }
 
+/// The methods that share their first stage, at their default options.
 fn sharers() -> String {
     let names: Vec<&str> = crate::strategy::METHODS
         .iter()
         .filter(|m| {
-            // a method's default options decide whether it shares (none of them has an option that changes it)
             let s = crate::config::setting::PRESETS.iter().find(|p| p.0 == "kitchen-5-1").map(|p| p.1);
             s.and_then(|t| Setting::from_toml(t, Path::new("kitchen-5-1")).ok())
                 .map(|mut s| {
                     s.method = m.name.to_string();
                     let ok = crate::strategy::check_setting(&mut s, &crate::config::Source(PathBuf::new())).is_ok();
-                    ok && (m.build)(&s).shares_first_stage()
+                    ok && (m.build)(&s).first_stage().is_some()
                 })
                 .unwrap_or(false)
         })
         .map(|m| m.name)
         .collect();
-    format!("those that are: {}", names.join(", "))
+    format!("those that are: {}, NBAgent with the runs of its own SEP and SSR options", names.join(", "))
 }
 
 /// A donor for the run of `setting` in `own` among the other run directories beside it: the first
 /// in name order that [`check`] accepts. Candidates of the same setting name and seed that it
 /// refuses are reported with the reason.
 pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label: &str) -> Option<Donor> {
-    if !crate::strategy::for_method(setting).is_ok_and(|s| s.shares_first_stage())
+    if !crate::strategy::for_method(setting).is_ok_and(|s| s.first_stage().is_some())
         || verify_iterations(setting).is_none()
     {
         return None;
@@ -351,28 +359,42 @@ mod tests {
         assert_eq!(verify_iterations(&s), None);
     }
 
-    /// The methods that say they share: the six without a first-stage difference from PerAct.
+    /// The methods that share a first stage: the six without a first-stage difference from
+    /// PerAct under one key, NBAgent's SRD and memory variants under the shipped run's.
     #[test]
-    fn six_methods_share_their_first_stage() {
+    fn six_methods_share_their_first_stage_and_nbagent_its_own() {
         let s = preset("kitchen-5-1");
+        let key = |s: &Setting| crate::strategy::for_method(s).unwrap().first_stage();
         let names: Vec<&str> = crate::strategy::METHODS
             .iter()
             .filter(|m| m.name != "joint" && m.name != "gnfactor")
             .filter(|m| {
                 let mut t = s.clone();
                 t.method = m.name.to_string();
-                (m.build)(&t).shares_first_stage()
+                key(&t).as_deref() == Some(crate::strategy::PERACT_FIRST_STAGE)
             })
             .map(|m| m.name)
             .collect();
         assert_eq!(names, ["ft", "er", "lwf", "icarl", "podnet", "m2distill"]);
-        assert!(sharers().ends_with("ft, er, lwf, icarl, podnet, m2distill"), "{}", sharers());
-        // what reaches the first stage: not the method, not the methods' tables
+        assert!(sharers().contains("ft, er, lwf, icarl, podnet, m2distill, nbagent"), "{}", sharers());
+        // what reaches the first stage beyond the key: not the method, the tables or the memory
         let mut lwf = s.clone();
         lwf.method = "lwf".into();
+        lwf.memory = 2;
         assert_eq!(first_stage_part(&lwf).unwrap(), first_stage_part(&s).unwrap());
         let mut other = s.clone();
         other.train.lr = 1e-3;
         assert_ne!(first_stage_part(&other).unwrap(), first_stage_part(&s).unwrap());
+        // NBAgent: SRD's weight leaves the key, SEP's threshold and SSR do not
+        let with = |table: &str, toml: &str| {
+            let mut t = s.clone();
+            t.options.insert(table.into(), toml::from_str(toml).unwrap());
+            crate::strategy::check_setting(&mut t, &crate::config::Source(PathBuf::from("x"))).unwrap();
+            key(&t)
+        };
+        assert!(key(&s).unwrap().starts_with("NBAgent"));
+        assert_eq!(with("srd", "lambda = 0.0"), key(&s));
+        assert_ne!(with("sep", "delta = 0.9"), key(&s));
+        assert_ne!(with("ssr", "enabled = false"), key(&s));
     }
 }

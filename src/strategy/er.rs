@@ -22,8 +22,8 @@ impl Strategy for ExperienceReplay {
     fn name(&self) -> &'static str {
         "er"
     }
-    fn shares_first_stage(&self) -> bool {
-        true
+    fn first_stage(&self) -> Option<String> {
+        Some(super::PERACT_FIRST_STAGE.into())
     }
     fn replay(&self) -> bool {
         true

@@ -19,7 +19,7 @@ impl Strategy for FineTuning {
     fn name(&self) -> &'static str {
         "ft"
     }
-    fn shares_first_stage(&self) -> bool {
-        true
+    fn first_stage(&self) -> Option<String> {
+        Some(super::PERACT_FIRST_STAGE.into())
     }
 }

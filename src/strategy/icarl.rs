@@ -61,8 +61,8 @@ impl Strategy for Icarl {
     fn name(&self) -> &'static str {
         "icarl"
     }
-    fn shares_first_stage(&self) -> bool {
-        true
+    fn first_stage(&self) -> Option<String> {
+        Some(super::PERACT_FIRST_STAGE.into())
     }
     fn replay(&self) -> bool {
         true

@@ -55,8 +55,8 @@ impl Strategy for Lwf {
     fn name(&self) -> &'static str {
         "lwf"
     }
-    fn shares_first_stage(&self) -> bool {
-        true
+    fn first_stage(&self) -> Option<String> {
+        Some(super::PERACT_FIRST_STAGE.into())
     }
     fn replay(&self) -> bool {
         true

@@ -90,8 +90,8 @@ impl Strategy for M2Distill {
     fn name(&self) -> &'static str {
         "m2distill"
     }
-    fn shares_first_stage(&self) -> bool {
-        true
+    fn first_stage(&self) -> Option<String> {
+        Some(super::PERACT_FIRST_STAGE.into())
     }
     fn replay(&self) -> bool {
         true

@@ -145,6 +145,9 @@ pub fn check_setting(setting: &mut Setting, src: &Source) -> std::result::Result
     (m.check)(setting).map_err(|(k, v, allowed)| src.invalid(&k, v, &allowed))
 }
 
+/// The first-stage key of the methods that train their first stage as PerAct does.
+pub const PERACT_FIRST_STAGE: &str = "PerAct's first stage";
+
 /// What a batch chunk gives a strategy's extra loss.
 pub struct LossInput<'a> {
     pub student: &'a QOutput,
@@ -192,13 +195,14 @@ pub trait Strategy: Send + Sync {
     fn herding(&self) -> bool {
         false
     }
-    /// Its first stage is PerAct's plain training: the plain model, every variable training, the
-    /// cross-entropy alone (no memory and no previous model exist yet, and nothing else is added).
-    /// For one setting and seed all such methods give that stage the same bits, so a run can take
-    /// it from another's (`experiment::share`; `tests/sweep.rs` checks the bits of every method
-    /// that says so).
-    fn shares_first_stage(&self) -> bool {
-        false
+    /// What its first stage trains, as a key: two runs of the same setting (its keys but the
+    /// method, the methods' tables and the memory size, which the first stage never reads) and
+    /// the same key give that stage the same bits, so one can take it from the other
+    /// (`experiment::share`; `tests/sweep.rs` checks every key on the tiny model). `None`: not
+    /// shared. FT, ER, LwF, iCaRL, PODNet and M2Distill all train it as PerAct does (no memory and
+    /// no previous model exist yet, and nothing else is added), so they share one key.
+    fn first_stage(&self) -> Option<String> {
+        None
     }
     /// Does a chunk with these samples (`true`: from the memory) need the teacher's outputs?
     /// Default: where it holds memory samples (the teacher's forward is skipped elsewhere).

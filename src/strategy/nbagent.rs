@@ -182,6 +182,12 @@ impl Strategy for NbAgent {
     fn teacher(&self) -> bool {
         true
     }
+    /// SRD needs a previous stage, and the memory the later stages: the first stage is decided by
+    /// SEP's options and SSR's, so NBAgent's SRD and memory variants (`no-srd`, `lambda2-v`,
+    /// `memN`) share it with the shipped run of their seed.
+    fn first_stage(&self) -> Option<String> {
+        Some(format!("NBAgent sep={} delta={} trains={:?} ssr={:?}", self.sep, self.delta, self.slots, self.ssr))
+    }
     fn ssr(&self) -> Option<super::ssr::SsrOptions> {
         self.ssr.clone()
     }

@@ -143,8 +143,8 @@ impl Strategy for PodNet {
     fn name(&self) -> &'static str {
         "podnet"
     }
-    fn shares_first_stage(&self) -> bool {
-        true
+    fn first_stage(&self) -> Option<String> {
+        Some(super::PERACT_FIRST_STAGE.into())
     }
     fn replay(&self) -> bool {
         true
