@@ -17,8 +17,8 @@
 //! learning rate and gradient norm with the donor's log, exactly; only if all agree does it copy
 //! the donor's final first-stage checkpoint and log. (Another commit that gives other bits is
 //! caught here.) Its run directory is then exactly that of a run killed after the first stage's
-//! last iteration, before its evaluation: the stage is evaluated again by this run (about 2 of
-//! kitchen-5-1's ~20 minutes of evaluation), so the evaluation, the simulator and the test
+//! last iteration, before its evaluation: the stage is evaluated again by this run (under a minute on
+//! kitchen-5-1), so the evaluation, the simulator and the test
 //! episodes are this run's own. `first_stage.json` records the donor, and `provenance.json` lists
 //! the processes that trained the donor's first stage before this run's own.
 
