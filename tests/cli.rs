@@ -198,3 +198,24 @@ fn sep_prints_similarity_the_delta_table_and_routes() {
     assert!(dir.path().join("figs/kitchen-similarity.png").is_file());
     assert!(dir.path().join("figs/kitchen-similarity.svg").is_file());
 }
+
+/// Every setting file the repository ships (the paper's settings, the ablations, the levers of
+/// issue 28) reads, checks and plans as a sweep.
+#[test]
+fn every_shipped_setting_file_plans() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let mut n = 0;
+    for dir in ["configs/settings", "configs/ablations", "configs/levers"] {
+        for e in std::fs::read_dir(root.join(dir)).unwrap().flatten() {
+            let p = e.path();
+            if p.extension().is_some_and(|x| x == "toml") {
+                let tmp = tempfile::tempdir().unwrap();
+                let o = nbagent(&["sweep", "--settings", p.to_str().unwrap(), "--dry-run"], tmp.path());
+                assert_eq!(o.status.code(), Some(0), "{}: {}", p.display(), stderr(&o));
+                assert!(String::from_utf8_lossy(&o.stdout).contains("1 new"), "{}", p.display());
+                n += 1;
+            }
+        }
+    }
+    assert!(n >= 22, "{n} files");
+}
