@@ -56,6 +56,8 @@ fn snapshot(dir: &Path) -> BTreeMap<PathBuf, String> {
                     let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
                     v.as_object_mut().unwrap().remove("compute");
                     v.as_object_mut().unwrap().remove("provenance");
+                    // named apart: `first_stage.json`
+                    v.as_object_mut().unwrap().remove("first_stage_from");
                     v.to_string()
                 }
                 "train_log.jsonl" => String::from_utf8(bytes)
@@ -250,6 +252,8 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
         if shared {
             let record = std::fs::read_to_string(dir.join(format!("kept/{run}/first_stage.json"))).unwrap();
             assert!(record.contains("\"verified_iterations\": 3"), "{record}");
+            let results = std::fs::read_to_string(dir.join(format!("kept/{run}/results.json"))).unwrap();
+            assert!(results.contains("\"first_stage_from\""), "results.json names the donor");
             // the stage's checkpoints before its last are the donor's to keep
             want.retain(|k, _| {
                 !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006")

@@ -56,6 +56,9 @@ pub struct Results {
     /// are then those of its last finished stage). 0 in results written before this was recorded.
     #[serde(default)]
     pub stages_total: usize,
+    /// The run its first stage was taken from (`experiment::share`), when it was.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_stage_from: Option<crate::experiment::share::Record>,
 }
 
 impl Results {
@@ -623,11 +626,20 @@ pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
 /// each run's otherwise (other kernels give other bits for the same seed).
 fn provenance_note(runs: &[Results]) -> String {
     let desc = |r: &Results| {
-        if r.provenance.is_empty() {
+        let mut d = if r.provenance.is_empty() {
             "not recorded".to_string()
         } else {
             r.provenance.iter().map(|p| p.describe()).collect::<Vec<_>>().join(", then ")
+        };
+        if let Some(f) = &r.first_stage_from {
+            d.push_str(&format!(
+                " (its first stage taken from {}, {}, after {} iterations of the same bits)",
+                f.from.display(),
+                f.method,
+                f.verified_iterations
+            ));
         }
+        d
     };
     let mut all: Vec<String> = runs.iter().map(desc).collect();
     all.sort();
@@ -682,6 +694,7 @@ mod tests {
             compute: Compute::default(),
             routing_accuracy: None,
             provenance: Vec::new(),
+            first_stage_from: None,
         }
     }
 

@@ -199,6 +199,7 @@ pub fn write(
         routing_accuracy: sep.then(|| routing_accuracy(setting, evals, owners)),
         provenance: provenance.to_vec(),
         stages_total: setting.stages.len(),
+        first_stage_from: super::share::record_of(root),
     };
     r.write(root)
 }
