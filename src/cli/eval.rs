@@ -223,6 +223,9 @@ pub struct ReportArgs {
 /// method's name).
 fn labelled_results(dir: &Path) -> Result<Results> {
     let mut r = Results::read(&dir.join("results.json"))?;
+    if let Ok(log) = std::fs::read_to_string(dir.join("train_log.jsonl")) {
+        r.stage_losses = crate::eval::report::StageLoss::of_log(&log);
+    }
     if dir.join("setting.json").is_file() {
         r.method = crate::strategy::run_label(&run_setting(dir)?);
     }

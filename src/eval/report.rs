@@ -59,6 +59,44 @@ pub struct Results {
     /// The run its first stage was taken from (`experiment::share`), when it was.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub first_stage_from: Option<crate::experiment::share::Record>,
+    /// The training loss at the end of each stage, from `train_log.jsonl` ([`StageLoss::of_log`]);
+    /// not stored in `results.json` (the log is beside it), filled in when a run is read.
+    #[serde(skip)]
+    pub stage_losses: Vec<StageLoss>,
+}
+
+/// The training loss at the end of a stage: the mean over the stage's last tenth of logged lines
+/// (at least one), so that one batch's noise does not decide it.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageLoss {
+    /// PerAct's cross-entropy: translation + rotation + gripper + collision.
+    pub behaviour: f64,
+    /// The method's own term (distillation, SRD), already weighted.
+    pub extra: f64,
+    /// SSR's term.
+    pub ssr: f64,
+}
+
+impl StageLoss {
+    /// Per stage, from a run's log (lines of a stage in the order written).
+    pub fn of_log(text: &str) -> Vec<StageLoss> {
+        let lines: Vec<crate::train::step::LogLine> =
+            text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+        let stages = lines.iter().map(|l| l.stage + 1).max().unwrap_or(0);
+        (0..stages)
+            .map(|m| {
+                let of: Vec<&crate::train::step::LogLine> = lines.iter().filter(|l| l.stage == m).collect();
+                let tail = &of[of.len() - (of.len() / 10).max(1).min(of.len())..];
+                let n = tail.len().max(1) as f64;
+                let mean = |f: &dyn Fn(&crate::train::step::LogLine) -> f64| tail.iter().map(|l| f(l)).sum::<f64>() / n;
+                StageLoss {
+                    behaviour: mean(&|l| l.trans + l.rot + l.grip + l.coll),
+                    extra: mean(&|l| l.extra),
+                    ssr: mean(&|l| l.ssr),
+                }
+            })
+            .collect()
+    }
 }
 
 impl Results {
@@ -483,6 +521,55 @@ impl<'a> Groups<'a> {
     }
 
     /// Per setting, each method's success on every skill after the last stage (mean over seeds).
+    /// The training loss at the end of each stage, mean over seeds: PerAct's cross-entropy, and
+    /// the method's own terms where it has them. Runs read without their log are left out.
+    fn losses(&self, md: &mut String) {
+        let with: Vec<&Group> =
+            self.groups.iter().filter(|g| g.runs.iter().all(|r| !r.stage_losses.is_empty())).collect();
+        if with.is_empty() {
+            return;
+        }
+        md.push_str(
+            "\nTraining loss at the end of each stage (the mean of its last tenth of logged iterations, mean over \
+             seeds): PerAct's cross-entropy (translation + rotation + gripper + collision) over the whole batch, \
+             memory samples included; `+ x` the method's own term, `+ ssr y` SSR's, both as weighted in the total.\n",
+        );
+        for s in &self.settings {
+            let gs: Vec<&&Group> = with.iter().filter(|g| &g.setting == s).collect();
+            let stages = gs.iter().flat_map(|g| g.runs.iter().map(|r| r.stage_losses.len())).max().unwrap_or(0);
+            if gs.is_empty() || stages == 0 {
+                continue;
+            }
+            md.push_str(&format!("\n{s}:\n\n| method | n |"));
+            for m in 1..=stages {
+                md.push_str(&format!(" stage {m} |"));
+            }
+            md.push_str(&format!("\n|---|---|{}\n", "---|".repeat(stages)));
+            for g in gs {
+                md.push_str(&format!("| {} | {} |", g.method, g.runs.len()));
+                for m in 0..stages {
+                    let at: Vec<&StageLoss> = g.runs.iter().filter_map(|r| r.stage_losses.get(m)).collect();
+                    if at.len() < g.runs.len() {
+                        md.push_str(" - |");
+                        continue;
+                    }
+                    let mean = |f: fn(&StageLoss) -> f64| at.iter().map(|l| f(l)).sum::<f64>() / at.len() as f64;
+                    let (b, x, r) = (mean(|l| l.behaviour), mean(|l| l.extra), mean(|l| l.ssr));
+                    let mut c = format!(" {b:.3}");
+                    if x != 0.0 {
+                        c.push_str(&format!(" + {x:.3}"));
+                    }
+                    if r != 0.0 {
+                        c.push_str(&format!(" + ssr {r:.3}"));
+                    }
+                    md.push_str(&c);
+                    md.push_str(" |");
+                }
+                md.push('\n');
+            }
+        }
+    }
+
     fn per_skill(&self, md: &mut String) {
         md.push_str("\nPer skill, after the last stage (success %, mean over seeds):\n\n");
         for s in &self.settings {
@@ -618,6 +705,7 @@ pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
     md.push_str(&provenance_note(runs));
     let done_owned: Vec<Results> = done.iter().map(|r| (*r).clone()).collect();
     md.push_str(&compute_table(&done_owned));
+    gs.losses(&mut md);
     gs.per_skill(&mut md);
     (md, runs_csv(runs))
 }
@@ -671,6 +759,28 @@ pub fn csv_field(s: &str) -> String {
 mod tests {
     use super::*;
 
+    /// A stage's end loss is the mean of its last tenth of lines (at least one), by hand: stage 0
+    /// has 20 lines (the last 2), stage 1 has 3 (the last 1); the terms are summed as the
+    /// cross-entropy and kept apart as the method's and SSR's.
+    #[test]
+    fn stage_losses_are_the_mean_of_each_stages_last_tenth() {
+        let line = |stage: usize, iter: u64, t: f64, x: f64| {
+            format!(
+                "{{\"stage\":{stage},\"iter\":{iter},\"loss\":0,\"trans\":{t},\"rot\":1.0,\"grip\":0.5,\"coll\":0.25,\
+                 \"extra\":{x},\"ssr\":0.125,\"lr\":0.001,\"grad_norm\":1.0,\"it_s\":3.0}}"
+            )
+        };
+        let mut log: Vec<String> = (1..=20).map(|i| line(0, i * 10, i as f64, 0.0)).collect();
+        log.extend((1..=3).map(|i| line(1, i * 10, 10.0 * i as f64, 0.5)));
+        log.push("not a line".into());
+        let l = StageLoss::of_log(&log.join("\n"));
+        assert_eq!(l.len(), 2);
+        // stage 0: trans of lines 19 and 20, mean 19.5, plus 1 + 0.5 + 0.25
+        assert_eq!(l[0], StageLoss { behaviour: 19.5 + 1.75, extra: 0.0, ssr: 0.125 });
+        assert_eq!(l[1], StageLoss { behaviour: 30.0 + 1.75, extra: 0.5, ssr: 0.125 });
+        assert!(StageLoss::of_log("").is_empty());
+    }
+
     fn run(
         setting: &str,
         method: &str,
@@ -695,6 +805,7 @@ mod tests {
             routing_accuracy: None,
             provenance: Vec::new(),
             first_stage_from: None,
+            stage_losses: Vec::new(),
         }
     }
 

@@ -200,6 +200,7 @@ pub fn write(
         provenance: provenance.to_vec(),
         stages_total: setting.stages.len(),
         first_stage_from: super::share::record_of(root),
+        stage_losses: Vec::new(),
     };
     r.write(root)
 }
