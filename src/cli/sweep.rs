@@ -281,7 +281,14 @@ pub fn run(a: SweepArgs) -> Result<i32> {
                     Err(e) => format!(", unreadable: {e:#}"),
                 },
             };
-            println!("run {}/{n}: {} ({s:?}{other})", k + 1, p.dir.display());
+            // where a new run's first stage would come from, as things stand now
+            let from = match (s, a.no_share_first_stage) {
+                (State::New, false) => share::find(&p.dir, &p.setting, a.threads, true, "")
+                    .map(|d| format!(", first stage from {}", d.dir.display()))
+                    .unwrap_or_default(),
+                _ => String::new(),
+            };
+            println!("run {}/{n}: {} ({s:?}{other}{from})", k + 1, p.dir.display());
         }
         return Ok(0);
     }
