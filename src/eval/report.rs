@@ -570,30 +570,76 @@ impl<'a> Groups<'a> {
         }
     }
 
+    /// The paper's per-setting tables (its Tables II-V): per method, each skill's success after
+    /// the last stage (mean over seeds), then Base, Novel and All over them; for a continual
+    /// setting, the joint runs of its suite first as bound rows (their final success on the
+    /// same skills), and the last column NBAgent's All minus the row's (the paper's "Imp."),
+    /// where an `nbagent` run is among them.
     fn per_skill(&self, md: &mut String) {
-        md.push_str("\nPer skill, after the last stage (success %, mean over seeds):\n\n");
+        md.push_str("\nPer skill, after the last stage (success %, mean over seeds; the paper's Tables II-V):\n\n");
+        let is_joint = |g: &Group| g.runs.iter().all(|r| r.matrix.stage_of.iter().all(|&s| s == 0));
+        let final_of = |g: &Group, sk: &str| -> Option<f64> {
+            let v: Vec<f64> = g
+                .runs
+                .iter()
+                .filter_map(|r| {
+                    let j = r.matrix.skills.iter().position(|x| x == sk)?;
+                    r.matrix.rows.last().and_then(|row| row.get(j).copied())
+                })
+                .collect();
+            (v.len() == g.runs.len() && !v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+        };
         for s in &self.settings {
             let rs: Vec<&Group> = self.groups.iter().filter(|g| &g.setting == s).collect();
             let Some(first) = rs.first().map(|g| g.runs[0]) else { continue };
+            let (skills, stage_of) = (&first.matrix.skills, &first.matrix.stage_of);
+            let continual = stage_of.iter().any(|&m| m > 0);
+            // rows: (label, group)
+            let mut rows: Vec<(String, &Group)> = Vec::new();
+            if continual {
+                for j in self.groups.iter().filter(|g| &g.setting != s && is_joint(g)) {
+                    if skills.iter().all(|sk| final_of(j, sk).is_some()) {
+                        rows.push((format!("{} (bound: {})", j.method, j.setting), j));
+                    }
+                }
+            }
+            rows.extend(rs.iter().map(|g| (g.method.clone(), *g)));
+            let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+            let summary = |g: &Group| -> [Option<f64>; 3] {
+                let per: Vec<(f64, usize)> =
+                    skills.iter().zip(stage_of).filter_map(|(sk, &m)| final_of(g, sk).map(|v| (v, m))).collect();
+                let pick =
+                    |f: &dyn Fn(usize) -> bool| per.iter().filter(|(_, m)| f(*m)).map(|(v, _)| *v).collect::<Vec<_>>();
+                [mean(&pick(&|m| m == 0)), mean(&pick(&|m| m > 0)), mean(&pick(&|_| true))]
+            };
+            let nb = rs.iter().find(|g| g.method == "nbagent").and_then(|g| summary(g)[2]);
             md.push_str(&format!("{s}:\n\n| method | n |"));
-            for sk in &first.matrix.skills {
+            for sk in skills {
                 md.push_str(&format!(" {sk} |"));
             }
+            md.push_str(" Base | Novel | All |");
+            if nb.is_some() {
+                md.push_str(" NBAgent's All minus this |");
+            }
             md.push_str("\n|---|---|");
-            md.push_str(&"---|".repeat(first.matrix.skills.len()));
+            md.push_str(&"---|".repeat(skills.len() + 3 + nb.is_some() as usize));
             md.push('\n');
-            for g in rs {
-                md.push_str(&format!("| {} | {} |", g.method, g.runs.len()));
-                for (i, sk) in first.matrix.skills.iter().enumerate() {
-                    let v: Vec<f64> = g
-                        .runs
-                        .iter()
-                        .filter_map(|r| {
-                            let j = r.matrix.skills.iter().position(|x| x == sk).unwrap_or(i);
-                            r.matrix.rows.last().and_then(|row| row.get(j).copied())
-                        })
-                        .collect();
-                    md.push_str(&format!(" {} |", cell(Estimate::of(&v).map(|e| Estimate { half: None, ..e }))));
+            let f = |v: Option<f64>| v.map(|v| format!("{:.1}", round1(v))).unwrap_or_else(|| "-".into());
+            for (label, g) in rows {
+                md.push_str(&format!("| {label} | {} |", g.runs.len()));
+                for sk in skills {
+                    md.push_str(&format!(" {} |", f(final_of(g, sk))));
+                }
+                let [b, n, a] = summary(g);
+                let (b, n) = if continual { (b, n) } else { (None, None) };
+                md.push_str(&format!(" {} | {} | {} |", f(b), f(n), f(a)));
+                if let Some(nb) = nb {
+                    let d = match (g.method.as_str(), a) {
+                        ("nbagent", _) if !label.contains("bound") => "-".to_string(),
+                        (_, Some(a)) => format!("{:+.1}", round1(nb - a)),
+                        _ => "-".into(),
+                    };
+                    md.push_str(&format!(" {d} |"));
                 }
                 md.push('\n');
             }
@@ -828,6 +874,32 @@ mod tests {
             "{row}"
         );
         assert_eq!((cells[5], cells[6], cells[7]), ("-", "-", "2"), "{row}");
+        // the per-skill table (the paper's Tables II-V): the bound row first, each skill's mean over
+        // seeds, Base / Novel / All over them, and NBAgent's All minus the row's
+        let mut with_nb = runs.clone();
+        with_nb.push(run(
+            "k-2-1",
+            "nbagent",
+            0,
+            &sk,
+            vec![0, 0, 1],
+            vec![vec![50.0, 30.0, f64::NAN], vec![50.0, 30.0, 20.0]],
+        ));
+        let (md, _) = comparison(&with_nb, None);
+        let table: Vec<&str> = md.lines().skip_while(|l| !l.starts_with("Per skill")).collect();
+        let cells = |start: &str| -> Vec<String> {
+            let row = table.iter().find(|l| l.starts_with(start)).unwrap_or_else(|| panic!("{start}: {md}"));
+            row.split('|').map(|c| c.trim().to_string()).filter(|c| !c.is_empty()).collect()
+        };
+        assert_eq!(
+            cells("| joint (bound: k-joint) |")[1..],
+            ["2", "70.0", "40.0", "25.0", "55.0", "25.0", "45.0", "-11.7"]
+        );
+        assert_eq!(cells("| er |")[1..], ["1", "40.0", "20.0", "10.0", "30.0", "10.0", "23.3", "+10.0"]);
+        assert_eq!(cells("| nbagent |")[1..], ["1", "50.0", "30.0", "20.0", "40.0", "20.0", "33.3", "-"]);
+        // the joint setting's own table: All alone
+        assert!(table.iter().any(|l| l.starts_with("| joint | 2 | 70.0 | 40.0 | 25.0 | - | - | 45.0 |")), "{md}");
+
         // a continual setting whose skills the joint run lacks gets no bound
         let other = run("l-1-1", "er", 0, &["x", "y"], vec![0, 1], vec![vec![10.0, f64::NAN], vec![5.0, 5.0]]);
         assert!(bound_values(&runs[1], &other).is_none());
