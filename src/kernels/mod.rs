@@ -11,6 +11,7 @@
 
 pub mod bias;
 pub mod composed;
+pub mod corner_sum;
 pub mod geglu;
 pub mod layer_norm;
 pub mod leaky_relu;
@@ -18,6 +19,7 @@ pub mod softmax;
 pub mod voxel_skip;
 
 pub use bias::add_bias;
+pub use corner_sum::corner_sum;
 pub use geglu::geglu;
 pub use layer_norm::layer_norm;
 pub use leaky_relu::leaky_relu;

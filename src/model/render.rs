@@ -198,7 +198,8 @@ impl Corners {
         let c = volume.dim(1)?;
         let np = self.weight.dim(1)?;
         let corners = volume.index_select(&self.index, 0)?.reshape((8, np, c))?;
-        corners.broadcast_mul(&self.weight.to_dtype(volume.dtype())?)?.sum(0)
+        // `corners.broadcast_mul(weight).sum(0)`, fused, with its bits
+        crate::kernels::corner_sum(&corners, &self.weight)
     }
 }
 
