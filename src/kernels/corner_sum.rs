@@ -21,7 +21,7 @@ fn cs_fwd<T: Real>(a: &[T], w: &[f32], np: usize, c: usize) -> Vec<T> {
             let wk = T::from(w[k * np + p]).expect("f32 converts");
             let row = &a[(k * np + p) * c..][..c];
             for (o, &x) in o.iter_mut().zip(row) {
-                *o = *o + x * wk;
+                *o += x * wk;
             }
         }
     });
