@@ -258,6 +258,30 @@ fn finished(p: &Planned, label: &str, results: Option<&Path>) -> Result<Option<S
     Ok(None)
 }
 
+/// `--dry-run`: each run with its state, a resumable one's setting check, and where a new one's
+/// first stage would come from as things stand now.
+fn print_plan(a: &SweepArgs, planned: &[Planned], states: &[State]) {
+    let n = planned.len();
+    for (k, (p, s)) in planned.iter().zip(states).enumerate() {
+        let other = match s {
+            State::New => String::new(),
+            _ => match crate::experiment::setting_differs(&p.dir, &p.setting) {
+                Ok(keys) if keys.is_empty() => String::new(),
+                Ok(keys) => format!(", of another setting: differs in {keys:?}"),
+                Err(e) => format!(", unreadable: {e:#}"),
+            },
+        };
+        // where a new run's first stage would come from, as things stand now
+        let from = match (s, a.no_share_first_stage) {
+            (State::New, false) => share::find(&p.dir, &p.setting, a.threads, true, "")
+                .map(|d| format!(", first stage from {}", d.dir.display()))
+                .unwrap_or_default(),
+            _ => String::new(),
+        };
+        println!("run {}/{n}: {} ({s:?}{other}{from})", k + 1, p.dir.display());
+    }
+}
+
 pub fn run(a: SweepArgs) -> Result<i32> {
     let planned = plan(&a)?;
     crate::util::set_compute_threads(a.threads);
@@ -272,24 +296,7 @@ pub fn run(a: SweepArgs) -> Result<i32> {
         count(State::New)
     );
     if a.dry_run {
-        for (k, (p, s)) in planned.iter().zip(&states).enumerate() {
-            let other = match s {
-                State::New => String::new(),
-                _ => match crate::experiment::setting_differs(&p.dir, &p.setting) {
-                    Ok(keys) if keys.is_empty() => String::new(),
-                    Ok(keys) => format!(", of another setting: differs in {keys:?}"),
-                    Err(e) => format!(", unreadable: {e:#}"),
-                },
-            };
-            // where a new run's first stage would come from, as things stand now
-            let from = match (s, a.no_share_first_stage) {
-                (State::New, false) => share::find(&p.dir, &p.setting, a.threads, true, "")
-                    .map(|d| format!(", first stage from {}", d.dir.display()))
-                    .unwrap_or_default(),
-                _ => String::new(),
-            };
-            println!("run {}/{n}: {} ({s:?}{other}{from})", k + 1, p.dir.display());
-        }
+        print_plan(&a, &planned, &states);
         return Ok(0);
     }
     let sim = crate::config::SimConfig::default_preset();

@@ -9,6 +9,7 @@
 pub mod film;
 pub mod metrics;
 pub mod plots;
+pub mod records;
 pub mod report;
 pub mod routing;
 pub mod stats;

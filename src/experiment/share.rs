@@ -36,16 +36,7 @@ use std::path::{Path, PathBuf};
 pub const FILE: &str = "first_stage.json";
 
 /// What `first_stage.json` holds.
-#[derive(Debug, Clone, serde::Serialize, serde::Deserialize, PartialEq)]
-pub struct Record {
-    /// The donor's run directory, as it was given.
-    pub from: PathBuf,
-    pub method: String,
-    /// The donor's checkpoint that was copied.
-    pub checkpoint: String,
-    /// Iterations this run trained itself and found equal to the donor's, term by term.
-    pub verified_iterations: u64,
-}
+pub type Record = crate::eval::records::FirstStage;
 
 /// A run that can give `setting` its first stage.
 #[derive(Debug, Clone)]
