@@ -100,26 +100,21 @@ fn sha(b: &[u8]) -> u64 {
     b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
+/// A folder with the tiny setting (`tiny.toml`) and two demonstrations of each of its skills.
+fn tiny_setting() -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    let skills = "pick_up_cup,open_grill,turn_tap,close_microwave";
+    let o =
+        nbagent(&["demos", "--suite", "kitchen", "--skills", skills, "--episodes", "2", "--out", "data"], tmp.path());
+    assert!(o.status.success(), "{}", text(&o));
+    std::fs::write(tmp.path().join("tiny.toml"), SETTING).unwrap();
+    tmp
+}
+
 #[test]
 fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = tiny_setting();
     let dir = tmp.path();
-    let o = nbagent(
-        &[
-            "demos",
-            "--suite",
-            "kitchen",
-            "--skills",
-            "pick_up_cup,open_grill,turn_tap,close_microwave",
-            "--episodes",
-            "2",
-            "--out",
-            "data",
-        ],
-        dir,
-    );
-    assert!(o.status.success(), "{}", text(&o));
-    std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
     let sweep = |runs: &str, extra: &[&str]| {
         let mut a =
             vec!["sweep", "--settings", "tiny.toml", "--methods", "er,nbagent", "--seeds", "0,1", "--runs", runs];
@@ -202,24 +197,8 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
 /// share, is refused by name before anything is written.
 #[test]
 fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
-    let tmp = tempfile::tempdir().unwrap();
+    let tmp = tiny_setting();
     let dir = tmp.path();
-    let o = nbagent(
-        &[
-            "demos",
-            "--suite",
-            "kitchen",
-            "--skills",
-            "pick_up_cup,open_grill,turn_tap,close_microwave",
-            "--episodes",
-            "2",
-            "--out",
-            "data",
-        ],
-        dir,
-    );
-    assert!(o.status.success(), "{}", text(&o));
-    std::fs::write(dir.join("tiny.toml"), SETTING).unwrap();
     let methods = ["ft", "er", "lwf", "icarl", "podnet", "m2distill"];
     let sweep = |runs: &str, extra: &[&str]| {
         let list = methods.join(",");
