@@ -226,6 +226,10 @@ fn labelled_results(dir: &Path) -> Result<Results> {
     if let Ok(log) = std::fs::read_to_string(dir.join("train_log.jsonl")) {
         r.stage_losses = crate::eval::report::StageLoss::of_log(&log);
     }
+    // a run written before results.json named its first stage's donor keeps it beside
+    if r.first_stage_from.is_none() {
+        r.first_stage_from = crate::experiment::share::record_of(dir);
+    }
     if dir.join("setting.json").is_file() {
         r.method = crate::strategy::run_label(&run_setting(dir)?);
     }
