@@ -179,22 +179,34 @@ pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label
         .filter(|p| p.join("setting.json").is_file())
         .collect();
     dirs.sort();
+    let key = crate::strategy::for_method(setting).ok().and_then(|s| s.first_stage());
     for d in dirs.iter().filter(|d| d.file_name() != own.file_name()) {
-        let same = std::fs::read_to_string(d.join("setting.json"))
-            .ok()
-            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-            .is_some_and(|v| v["name"] == setting.name.as_str() && v["seed"] == setting.seed);
-        if !same {
+        if !is_candidate(d, setting, key.as_deref()) {
             continue;
         }
         match check(d, setting, threads, evaluate) {
             Ok(donor) => return Some(donor),
-            // not a candidate: a method that does not share, or a first stage still training
-            Err(e) if e.to_string().contains("not shared") || e.to_string().contains("not finished") => {}
             Err(e) => eprintln!("{label}not sharing the first stage of {}: {e:#}", d.display()),
         }
     }
     None
+}
+
+/// Is run `dir` one that could give `setting` its first stage, before the checks: the same
+/// setting name and seed, a method with the same first-stage key, and that stage finished (a
+/// run of another method, or one still in its first stage, is passed over without a word)?
+fn is_candidate(dir: &Path, setting: &Setting, key: Option<&str>) -> bool {
+    let Ok(text) = std::fs::read_to_string(dir.join("setting.json")) else { return false };
+    let Ok(stored) = crate::strategy::stored_setting(&text, &crate::config::Source(dir.join("setting.json"))) else {
+        return false;
+    };
+    let theirs = crate::strategy::for_method(&stored).ok().and_then(|s| s.first_stage());
+    let ck = checkpoint::stage_dir(dir, 0, setting.stages[0].iterations);
+    stored.name == setting.name
+        && stored.seed == setting.seed
+        && theirs.is_some()
+        && theirs.as_deref() == key
+        && checkpoint::read_state(&ck).is_ok_and(|st| st.stage_done)
 }
 
 /// The first stage's lines of a run's log up to iteration `v`, as text without the it/s (the
