@@ -69,20 +69,11 @@ fn first_stage_part(setting: &Setting) -> Result<serde_json::Map<String, serde_j
     Ok(o)
 }
 
-fn read_log(dir: &Path) -> Result<Vec<LogLine>> {
-    let p = dir.join("train_log.jsonl");
-    let text = std::fs::read_to_string(&p).with_context(|| format!("cannot read {}", p.display()))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| serde_json::from_str(l).with_context(|| format!("{}: not a log line: {l}", p.display())))
-        .collect()
-}
-
 /// Can run `dir` give `setting` its first stage, trained on `threads` threads here? The donor, or
 /// an error naming what stands in the way.
 pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> Result<Donor> {
     let Some(key) = crate::strategy::for_method(setting)?.first_stage() else {
-        bail!("--method {}: its first stage is not shared ({})", setting.method, sharers());
+        bail!("--method {}: its first stage is not shared ({})", setting.method, sharers(setting));
     };
     if verify_iterations(setting).is_none() {
         bail!(
@@ -97,7 +88,12 @@ pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> R
     let stored = crate::strategy::stored_setting(&text, &crate::config::Source(path.clone()))?;
     match crate::strategy::for_method(&stored)?.first_stage() {
         None => {
-            bail!("{} is a run of {}, whose first stage is not shared ({})", dir.display(), stored.method, sharers())
+            bail!(
+                "{} is a run of {}, whose first stage is not shared ({})",
+                dir.display(),
+                stored.method,
+                sharers(setting)
+            )
         }
         Some(k) if k != key => bail!(
             "{} is a run of {} ({}), whose first stage is not shared with this one's ({key})",
@@ -136,26 +132,23 @@ pub fn check(dir: &Path, setting: &Setting, threads: usize, evaluate: bool) -> R
             here.device
         );
     }
-    let logged = read_log(dir)?.into_iter().filter(|l| l.stage == 0).count() as u64;
+    let logged = logged_bits(dir, n)?.len() as u64;
     if logged < n / setting.train.log_every.max(1) {
         bail!("{}: its log holds {logged} lines of the first stage, fewer than its {n} iterations give", dir.display());
     }
     Ok(Donor { dir: dir.to_path_buf(), method: stored.method, checkpoint: ck, provenance })
 }
 
-/// The methods that share their first stage, at their default options.
-fn sharers() -> String {
+/// The methods that share their first stage, at their default options, for `setting`.
+fn sharers(setting: &Setting) -> String {
     let names: Vec<&str> = crate::strategy::METHODS
         .iter()
         .filter(|m| {
-            let s = crate::config::setting::PRESETS.iter().find(|p| p.0 == "kitchen-5-1").map(|p| p.1);
-            s.and_then(|t| Setting::from_toml(t, Path::new("kitchen-5-1")).ok())
-                .map(|mut s| {
-                    s.method = m.name.to_string();
-                    let ok = crate::strategy::check_setting(&mut s, &crate::config::Source(PathBuf::new())).is_ok();
-                    ok && (m.build)(&s).first_stage().is_some()
-                })
-                .unwrap_or(false)
+            let mut s = setting.clone();
+            s.method = m.name.to_string();
+            s.options.clear();
+            let ok = crate::strategy::check_setting(&mut s, &crate::config::Source(PathBuf::new())).is_ok();
+            ok && (m.build)(&s).first_stage().is_some()
         })
         .map(|m| m.name)
         .collect();
@@ -379,7 +372,7 @@ mod tests {
             .map(|m| m.name)
             .collect();
         assert_eq!(names, ["ft", "er", "lwf", "icarl", "podnet", "m2distill"]);
-        assert!(sharers().contains("ft, er, lwf, icarl, podnet, m2distill, nbagent"), "{}", sharers());
+        assert!(sharers(&s).contains("ft, er, lwf, icarl, podnet, m2distill, nbagent"), "{}", sharers(&s));
         // what reaches the first stage beyond the key: not the method, the tables or the memory
         let mut lwf = s.clone();
         lwf.method = "lwf".into();
