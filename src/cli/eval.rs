@@ -53,8 +53,9 @@ pub struct EvalArgs {
 
 /// The policy of a checkpoint, the skill that opened each of its SEP slots (for oracle routing)
 /// and its stage.
-fn load_checkpoint(dir: &Path) -> Result<(Policy, Vec<String>, usize)> {
+fn load_checkpoint(dir: &Path, cache: &Path) -> Result<(Policy, Vec<String>, usize)> {
     let (p, st) = checkpoint::open_policy(dir)?;
+    let p = p.with_lifter(cache)?;
     let owners = serde_json::from_value(st.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
     Ok((p, owners, st.stage))
 }
@@ -145,7 +146,7 @@ fn eval_checkpoint(
     cache: &Path,
     change: crate::experiment::PlanOverride,
 ) -> Result<i32> {
-    let (policy, owners, stage) = load_checkpoint(dir)?;
+    let (policy, owners, stage) = load_checkpoint(dir, cache)?;
     let setting = match dir.parent().and_then(|p| p.parent()) {
         Some(run) if run.join("setting.json").is_file() => Some(run_setting(run)?),
         _ => None,

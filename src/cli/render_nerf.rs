@@ -29,6 +29,7 @@ pub type Opened = (Policy, TextEncoder, Option<crate::teacher::cache::Teacher>);
 /// error naming what is wrong (before anything is written).
 pub fn open(ck: &Path, cache: &Path) -> Result<Opened> {
     let (policy, _) = crate::train::checkpoint::open_policy(ck).with_context(|| format!("--nerf {}", ck.display()))?;
+    let policy = policy.with_lifter(cache)?;
     if policy.ssr.is_none() {
         bail!(
             "--nerf {}: the checkpoint has no NeRF head (train with `[ssr] enabled = true` or --method gnfactor)",
@@ -116,7 +117,16 @@ pub fn run(
         Some(b) => Some(Codes::new(&[b.route(&lang.sentence).map_or(0, |r| r.code)], &dev)?),
         None => None,
     };
-    let obs = Observer::for_model(&policy.cfg)?.observe(&rig.front.world_points(&front), &front.rgb, 1.0, 0, lang)?;
+    let map = policy.front_map(&front.rgb, front.width, front.height)?;
+    let side = crate::teacher::cache::Teacher::side(front.width);
+    let lifted = map.as_deref().map(|data| crate::model::input::FrontMap {
+        data,
+        dims: (crate::teacher::cache::CHANNELS, side, side),
+        width: front.width,
+        height: front.height,
+    });
+    let points = rig.front.world_points(&front);
+    let obs = Observer::for_model(&policy.cfg)?.observe_with(&points, &front.rgb, lifted, 1.0, 0, lang)?;
     let x = ModelInput::stack(std::iter::once(&obs), &policy.cfg, &dev)?;
     let q = policy.forward(&x, codes.as_ref(), None)?;
     let feats = q.features.as_ref().context("the policy gave no features")?;

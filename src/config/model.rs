@@ -75,6 +75,15 @@ pub struct ModelConfig {
     /// before the option existed were trained with.
     #[serde(default)]
     pub local_head: bool,
+    /// Features of the SSR teacher lifted into the voxels (0 = none): the front camera's
+    /// EfficientNet-Lite0 block-10 map (112 channels, `teacher::cache`) read bilinearly at each
+    /// pixel, scatter-meaned into the voxels as the colours are, and mapped per voxel through a
+    /// learnt linear layer and a leaky ReLU to this many features. They join each voxel's own
+    /// channels in the patch embedding and at the voxel skip's input (Act3D and 3D Diffuser Actor
+    /// lift 2-D foundation features into 3-D this way). The teacher then runs at inference, once
+    /// a step. Issue 28's lever; absent means 0, what every checkpoint before it was trained with.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub teacher_voxels: usize,
     /// Keys of options that were removed (`token_conv`, `trans_up`, `trans_sigma`, `c2f_extent`:
     /// off in every preset and no help, see docs/results.md): a checkpoint written before holds
     /// them at the value they always had (0, 1, 0, 0), which reads; any other value is refused by
@@ -91,6 +100,10 @@ pub struct ModelConfig {
 
 fn default_voxel_conv_size() -> usize {
     3
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 /// A removed option's key: absent, or the one value the option was ever used at. Two configs
@@ -159,7 +172,7 @@ impl ModelConfig {
     /// "Benchmarks"): PerAct's network without the per-voxel skip, its convolution and the local
     /// heads.
     pub fn peer(&self) -> ModelConfig {
-        ModelConfig { voxel_skip: 0, voxel_conv: 0, local_head: false, local_window: 0, ..self.clone() }
+        ModelConfig { voxel_skip: 0, voxel_conv: 0, local_head: false, local_window: 0, teacher_voxels: 0, ..self.clone() }
     }
 
     /// Cells a side of the translation output: the grid actions are named on (the voxel grid).
@@ -216,6 +229,7 @@ impl ModelConfig {
         if self.local_window > 0 && (self.local_window % 2 == 0 || !self.local_head || self.voxel_conv == 0) {
             return Err(src.invalid("local_window", self.local_window, "0, or odd with local_head and voxel_conv"));
         }
+        check_range(src, "teacher_voxels", self.teacher_voxels, 0, 64)?;
         if self.voxel_conv_size != 3 && self.voxel_conv_size != 5 {
             return Err(src.invalid("voxel_conv_size", self.voxel_conv_size, "3 or 5"));
         }
@@ -226,6 +240,22 @@ impl ModelConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `teacher_voxels`: absent is 0 and is not written (so configs and checkpoints from before
+    /// it read and compare as they were); 1-64 reads; anything else names the key and its range.
+    #[test]
+    fn teacher_voxels_is_checked_and_absent_means_none() {
+        let cpu = include_str!("../../configs/model/cpu.toml");
+        let shipped = ModelConfig::from_toml(cpu, Path::new("cpu.toml")).unwrap();
+        assert_eq!(shipped.teacher_voxels, 0);
+        assert!(!serde_json::to_string(&shipped).unwrap().contains("teacher_voxels"));
+        let on = ModelConfig::from_toml(&format!("{cpu}\nteacher_voxels = 16"), Path::new("m.toml")).unwrap();
+        assert_eq!(on.teacher_voxels, 16);
+        assert!(serde_json::to_string(&on).unwrap().contains("\"teacher_voxels\":16"));
+        let err = ModelConfig::from_toml(&format!("{cpu}\nteacher_voxels = 65"), Path::new("m.toml")).unwrap_err();
+        let err = err.to_string();
+        assert!(err.contains("teacher_voxels") && err.contains("65") && err.contains("64"), "{err}");
+    }
 
     /// `voxel_skip` is 0 or a width with a kernel; anything else names the key; absent is 0.
     #[test]

@@ -37,6 +37,7 @@ pub const MODELS: &[(&str, &str)] = &[
     ("tiny", include_str!("../../configs/model/tiny.toml")),
     ("cpu", include_str!("../../configs/model/cpu.toml")),
     ("paper", include_str!("../../configs/model/paper.toml")),
+    ("cpu-lifted", include_str!("../../configs/model/cpu-lifted.toml")),
 ];
 
 /// Closed-loop evaluation after each stage.

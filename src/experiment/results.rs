@@ -268,6 +268,7 @@ pub fn reevaluate(
             break;
         }
         let (policy, state) = checkpoint::open_policy(&dir)?;
+        let policy = policy.with_lifter(cache)?;
         let owners = serde_json::from_value(state.extra.get("owners").cloned().unwrap_or_default()).unwrap_or_default();
         stages.push((dir, policy, owners));
     }

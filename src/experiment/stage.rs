@@ -6,7 +6,7 @@ use super::start::Run;
 use crate::data::memory::{EpisodeRef, HerdingSelection, RandomSelection, ReplayMemory, SelectionRule};
 use crate::model::policy::Policy;
 use crate::train::checkpoint;
-use crate::train::data::{load_skill_with, SkillData, TrainEpisode};
+use crate::train::data::{load_skill_with, Keep, SkillData, TrainEpisode};
 use crate::train::lamb::Lamb;
 use crate::train::step::{
     batch_grads_ranked, lr_at, open_slots, route_batch, train_routed_slots, LogLine, StageSummary,
@@ -69,7 +69,7 @@ fn episode_feature(policy: &Policy, ep: &TrainEpisode, enc: &crate::lang::TextEn
     let mut obs = Vec::new();
     for o in &ep.obs {
         let Some(pair) = ep.pairs.iter().find(|p| p.obs_step == o.step) else { continue };
-        obs.push(observer.observe(&ep.points(o), &o.rgb, pair.open_amount, pair.t, lang.clone())?);
+        obs.push(observer.observe_with(&ep.points(o), &o.rgb, ep.front_map(o), pair.open_amount, pair.t, lang.clone())?);
     }
     let x = crate::model::input::ModelInput::stack(obs.iter(), &policy.cfg, &policy.device)?;
     let out = policy.forward(&x, None, None)?;
@@ -127,13 +127,14 @@ pub fn prepare(run: &mut Run, cache: &mut BTreeMap<String, SkillData>, m: usize)
     let needed: Vec<String> = setting.stages[..=m].iter().flat_map(|s| s.skills.clone()).collect();
     for sk in &needed {
         if !cache.contains_key(sk) {
-            let views = run.strategy.ssr().map_or(0, |s| s.views);
-            let teacher = run.teacher_net.as_ref();
-            let rule = setting.train.keyframes;
-            cache.insert(
-                sk.clone(),
-                load_skill_with(&opts.data, sk, setting.episodes, opts.threads, views, teacher, rule)?,
-            );
+            let ssr = run.strategy.ssr();
+            let keep = Keep {
+                views: ssr.as_ref().map_or(0, |s| s.views),
+                ring_teacher: run.teacher_net.as_ref().filter(|_| ssr.as_ref().is_some_and(|s| s.has_teacher())),
+                front_teacher: run.teacher_net.as_ref().filter(|_| run.cfg.teacher_voxels > 0),
+                rule: setting.train.keyframes,
+            };
+            cache.insert(sk.clone(), load_skill_with(&opts.data, sk, setting.episodes, opts.threads, &keep)?);
         }
     }
     let teacher = if (run.strategy.teacher() || run.strategy.herding()) && m > 0 {

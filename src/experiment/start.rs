@@ -166,6 +166,7 @@ impl<'a> Run<'a> {
         if let Some(ssr) = strategy.ssr() {
             policy = policy.with_ssr(ssr.nerf(), setting.seed)?;
         }
+        let mut policy = policy.with_lifter(&opts.cache)?;
         if let Some(b) = policy.bank.as_mut() {
             // the setting's threshold (a resumed run reads its bank, delta included, from its checkpoint)
             b.delta = strategy.delta();
@@ -190,8 +191,9 @@ impl<'a> Run<'a> {
         };
         let mut batcher = Batcher::new(&cfg)?;
         batcher.ssr_rays = strategy.ssr().map_or(0, |s| s.rays);
-        let strategy_teacher =
-            strategy.ssr().filter(|s| s.has_teacher()).map(|_| crate::teacher::cache::LazyTeacher::new(&opts.cache));
+        // SSR's semantic targets and `teacher_voxels`' lifted features come from the one teacher
+        let needs_teacher = strategy.ssr().is_some_and(|s| s.has_teacher()) || cfg.teacher_voxels > 0;
+        let strategy_teacher = needs_teacher.then(|| crate::teacher::cache::LazyTeacher::new(&opts.cache));
         let mut run = Run {
             setting,
             opts,

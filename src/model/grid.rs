@@ -56,11 +56,15 @@ pub fn patchify(voxels: &Tensor, p: usize) -> Result<Tensor> {
                     }
                     continue;
                 }
-                for z in 0..n {
-                    let (qz, pz) = (z / p, z % p);
-                    let at = ((((qx * q + qy) * q + qz) * p + px) * p + py) * p + pz;
-                    for (c, o) in d[at * f..(at + 1) * f].iter_mut().enumerate() {
-                        *o = s[c * n3 + from + z];
+                // channel by channel: each channel's row of the line is read in order, and the
+                // line's voxels (n * f values) stay in the cache while they are written
+                let at: Vec<usize> = (0..n)
+                    .map(|z| ((((qx * q + qy) * q + z / p) * p + px) * p + py) * p + z % p)
+                    .map(|a| a * f)
+                    .collect();
+                for c in 0..f {
+                    for (&a, &v) in at.iter().zip(&s[c * n3 + from..][..n]) {
+                        d[a + c] = v;
                     }
                 }
             }
@@ -120,20 +124,20 @@ mod tests {
     #[test]
     fn patchify_loop_equals_the_composition() {
         let dev = Device::Cpu;
-        for (n, p) in [(8, 2), (8, 4), (12, 3)] {
-            let vox = Tensor::arange(0f32, (2 * CHANNELS * n * n * n) as f32, &dev)
-                .unwrap()
-                .reshape((2, CHANNELS, n, n, n))
-                .unwrap();
+        // the grid's channels (the fast path) and another count (the channel-by-channel path of
+        // the lifted teacher features)
+        for (n, p, f) in [(8, 2, CHANNELS), (8, 4, CHANNELS), (12, 3, CHANNELS), (8, 4, 7), (12, 3, 13)] {
+            let vox =
+                Tensor::arange(0f32, (2 * f * n * n * n) as f32, &dev).unwrap().reshape((2, f, n, n, n)).unwrap();
             let fast = patchify(&vox, p).unwrap();
             let var = candle_core::Var::from_tensor(&vox).unwrap();
             let slow = patchify(var.as_tensor(), p).unwrap();
             assert_eq!(fast.dims(), slow.dims());
             let (a, b): (Vec<f32>, Vec<f32>) =
                 (fast.flatten_all().unwrap().to_vec1().unwrap(), slow.flatten_all().unwrap().to_vec1().unwrap());
-            assert_eq!(a, b, "n {n}, p {p}");
+            assert_eq!(a, b, "n {n}, p {p}, f {f}");
             // token (0, 0, 1), voxel (0, 0, 0), channel 1: grid voxel (0, 0, p) of channel 1
-            assert_eq!(a[p * p * p * CHANNELS + 1], (n * n * n + p) as f32);
+            assert_eq!(a[p * p * p * f + 1], (n * n * n + p) as f32);
         }
     }
 

@@ -33,21 +33,111 @@ pub fn proprio(open_amount: f32, t: usize) -> [f32; 4] {
 /// One step as the policy reads it.
 #[derive(Debug, Clone)]
 pub struct Observation {
-    /// `[10, n, n, n]`, channel-first (`voxel::VoxelGrid`).
+    /// `[10, n, n, n]`, channel-first (`voxel::VoxelGrid`); with `teacher_voxels` the lifted map
+    /// `[112, n, n, n]` follows ([`lift`]).
     pub voxels: Vec<f32>,
     pub proprio: [f32; 4],
     pub lang: Arc<Encoded>,
 }
 
+/// Channels of the model's voxel input: the grid's 10, and with `teacher_voxels` the teacher's
+/// 112 per voxel after them ([`lift`]).
+pub fn input_channels(cfg: &ModelConfig) -> usize {
+    CHANNELS + if cfg.teacher_voxels > 0 { crate::teacher::cache::CHANNELS } else { 0 }
+}
+
+/// The teacher's feature map of one front-camera image (`teacher_voxels`): `[c, h, w]` row-major,
+/// divided by SSR's divisor, for an image of `width x height` pixels.
+#[derive(Debug, Clone, Copy)]
+pub struct FrontMap<'a> {
+    pub data: &'a [half::f16],
+    pub dims: (usize, usize, usize),
+    pub width: usize,
+    pub height: usize,
+}
+
+/// The map lifted into the grid: each pixel's point (`points`, row-major over the image, NaN
+/// where nothing was seen) takes the map's bilinear value at the pixel's centre (cells' values at
+/// their centres, clamped at the border, as `teacher::feature_at`), and each voxel the mean over
+/// its points, the scatter-mean of the colours: `[c, n^3]`, zero in empty voxels.
+pub fn lift(spec: &GridSpec, points: &[[f32; 3]], map: FrontMap) -> Result<Vec<f32>> {
+    let (c, h, w) = map.dims;
+    if map.data.len() != c * h * w || points.len() != map.width * map.height || h == 0 || w == 0 {
+        bail!(
+            "a front map of {} values for [{c}, {h}, {w}] over {} points of a {} x {} image",
+            map.data.len(),
+            points.len(),
+            map.width,
+            map.height
+        );
+    }
+    // the map pixel-major in f32, so a tap reads one row of c values
+    let mut rows = vec![0f32; h * w * c];
+    for ch in 0..c {
+        for (j, x) in map.data[ch * h * w..(ch + 1) * h * w].iter().enumerate() {
+            rows[j * c + ch] = x.to_f32();
+        }
+    }
+    let nn = spec.len();
+    let mut slot = vec![u32::MAX; nn];
+    let mut voxels: Vec<usize> = Vec::new();
+    let mut sums: Vec<f32> = Vec::new();
+    let mut counts: Vec<f32> = Vec::new();
+    let at = |p: usize, cells: usize, px: usize| {
+        (((p as f32 + 0.5) * cells as f32 / px as f32) - 0.5).clamp(0.0, (cells - 1) as f32)
+    };
+    for (i, p) in points.iter().enumerate() {
+        let Some(v) = spec.voxel_of(*p) else { continue };
+        if slot[v] == u32::MAX {
+            slot[v] = voxels.len() as u32;
+            voxels.push(v);
+            sums.resize(sums.len() + c, 0.0);
+            counts.push(0.0);
+        }
+        let k = slot[v] as usize;
+        counts[k] += 1.0;
+        let (y, x) = (at(i / map.width, h, map.height), at(i % map.width, w, map.width));
+        let (y0, x0) = (y.floor() as usize, x.floor() as usize);
+        let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
+        let (fy, fx) = (y - y0 as f32, x - x0 as f32);
+        let taps = [
+            (y0 * w + x0, (1.0 - fx) * (1.0 - fy)),
+            (y0 * w + x1, fx * (1.0 - fy)),
+            (y1 * w + x0, (1.0 - fx) * fy),
+            (y1 * w + x1, fx * fy),
+        ];
+        let acc = &mut sums[k * c..(k + 1) * c];
+        for &(j, wt) in &taps {
+            for (s, &m) in acc.iter_mut().zip(&rows[j * c..(j + 1) * c]) {
+                *s += m * wt;
+            }
+        }
+    }
+    let mut out = vec![0.0; c * nn];
+    for (k, &v) in voxels.iter().enumerate() {
+        for ch in 0..c {
+            out[ch * nn + v] = sums[k * c + ch] / counts[k];
+        }
+    }
+    Ok(out)
+}
+
 /// Makes observations on the model's grid (it holds the voxeliser's buffers).
 pub struct Observer {
     grid: VoxelGrid,
+    /// Whether observations carry the teacher's lifted features (`teacher_voxels`).
+    lifted: bool,
 }
 
 impl Observer {
     /// The workspace grid of `cfg` (RLBench's bounds, `grid^3` voxels).
     pub fn for_model(cfg: &ModelConfig) -> Result<Observer> {
-        Ok(Observer { grid: VoxelGrid::new(GridSpec::rlbench(cfg.grid)?) })
+        Ok(Observer { grid: VoxelGrid::new(GridSpec::rlbench(cfg.grid)?), lifted: cfg.teacher_voxels > 0 })
+    }
+
+    /// Whether this model's observations need the front camera's teacher map.
+    pub fn needs_map(&self) -> bool {
+        self.lifted
     }
 
     pub fn spec(&self) -> GridSpec {
@@ -64,14 +154,35 @@ impl Observer {
         t: usize,
         lang: Arc<Encoded>,
     ) -> Result<Observation> {
-        let voxels = self.grid.voxelize(points, rgb)?.to_vec();
+        self.observe_with(points, rgb, None, open_amount, t, lang)
+    }
+
+    /// [`Observer::observe`] with the front camera's teacher map, which a model with
+    /// `teacher_voxels` needs (lifted into the grid after its 10 channels) and others ignore.
+    pub fn observe_with(
+        &mut self,
+        points: &[[f32; 3]],
+        rgb: &[u8],
+        map: Option<FrontMap>,
+        open_amount: f32,
+        t: usize,
+        lang: Arc<Encoded>,
+    ) -> Result<Observation> {
+        let mut voxels = self.grid.voxelize(points, rgb)?.to_vec();
+        if self.lifted {
+            let Some(map) = map else {
+                bail!("this model lifts the teacher's features into its voxels (teacher_voxels): an observation needs the front camera's map")
+            };
+            voxels.extend(lift(&self.grid.spec, points, map)?);
+        }
         Ok(Observation { voxels, proprio: proprio(open_amount, t), lang })
     }
 }
 
 /// A batch of observations as the model takes it.
 pub struct ModelInput {
-    /// `[b, 10, n, n, n]`.
+    /// `[b, 10, n, n, n]`, or `[b, 122, n, n, n]` with `teacher_voxels` (the lifted map after the
+    /// grid's channels).
     pub voxels: Tensor,
     /// `[b, 4]`.
     pub proprio: Tensor,
@@ -87,12 +198,13 @@ impl ModelInput {
     ) -> Result<Self> {
         let b = obs.len();
         let n = cfg.grid;
-        let mut voxels = Vec::with_capacity(b * CHANNELS * n * n * n);
+        let ch = input_channels(cfg);
+        let mut voxels = Vec::with_capacity(b * ch * n * n * n);
         let mut prop = Vec::with_capacity(b * 4);
         let mut lang = Vec::with_capacity(b * cfg.lang_len * crate::lang::DIM);
         for o in obs {
-            if o.voxels.len() != CHANNELS * n * n * n {
-                bail!("an observation of {} voxel values for a {n}^3 grid of {CHANNELS} channels", o.voxels.len());
+            if o.voxels.len() != ch * n * n * n {
+                bail!("an observation of {} voxel values for a {n}^3 grid of {ch} channels", o.voxels.len());
             }
             if o.lang.mask.len() != cfg.lang_len {
                 bail!("language features of length {} for a model of lang_len {}", o.lang.mask.len(), cfg.lang_len);
@@ -102,7 +214,7 @@ impl ModelInput {
             lang.extend_from_slice(&o.lang.tokens);
         }
         Ok(ModelInput {
-            voxels: Tensor::from_vec(voxels, (b, CHANNELS, n, n, n), dev)?,
+            voxels: Tensor::from_vec(voxels, (b, ch, n, n, n), dev)?,
             proprio: Tensor::from_vec(prop, (b, 4), dev)?,
             lang: Tensor::from_vec(lang, (b, cfg.lang_len, crate::lang::DIM), dev)?,
         })
@@ -196,5 +308,55 @@ mod tests {
         assert_eq!(d[0].voxel, [3, 1, 2]);
         assert_eq!(d[0].rotation, [10, 71, 0]);
         assert!(d[0].gripper_open && !d[0].ignore_collisions);
+    }
+
+    /// `lift`: a 4 x 4 image over a 2 x 2 map of two channels (cell centres at pixels 0.5 and
+    /// 2.5 of the map's grid, so pixel 1 is half-way and pixels 0 and 3 clamp to the border);
+    /// two pixels in one voxel give their mean, NaN and out-of-bounds pixels nothing; the
+    /// observer of a lifting model appends the channels and refuses an observation without a map.
+    #[test]
+    fn lift_scatter_means_the_bilinear_features() {
+        let spec = GridSpec::new([0.0, 0.0, 0.0, 1.0, 1.0, 1.0], 4).unwrap();
+        // channel 0 is the cell's index, channel 1 ten times it
+        let map: Vec<half::f16> = [0.0f32, 1.0, 2.0, 3.0, 0.0, 10.0, 20.0, 30.0].map(half::f16::from_f32).to_vec();
+        let fm = FrontMap { data: &map, dims: (2, 2, 2), width: 4, height: 4 };
+        let mut points = vec![[f32::NAN; 3]; 16];
+        let voxel = |x: usize, y: usize, z: usize| [x as f32 * 0.25 + 0.1, y as f32 * 0.25 + 0.1, z as f32 * 0.25 + 0.1];
+        points[0] = voxel(0, 0, 0); // pixel (0, 0): cell 0
+        points[1] = voxel(1, 0, 0); // pixel (1, 0): x = 0.25 of the way -> 0.25
+        points[15] = voxel(1, 0, 0); // pixel (3, 3): cell 3 -> the voxel's mean is (0.25 + 3) / 2
+        points[5] = [2.0, 0.5, 0.5]; // outside the bounds
+        let out = lift(&spec, &points, fm).unwrap();
+        let nn = spec.len();
+        assert_eq!(out.len(), 2 * nn);
+        let v0 = 0;
+        let v1 = spec.voxel_of(voxel(1, 0, 0)).unwrap();
+        assert_eq!(v1, 16);
+        assert_eq!((out[v0], out[nn + v0]), (0.0, 0.0));
+        assert!((out[v1] - 1.625).abs() < 1e-6 && (out[nn + v1] - 16.25).abs() < 1e-5, "{} {}", out[v1], out[nn + v1]);
+        assert_eq!(out.iter().filter(|x| **x != 0.0).count(), 2, "only voxel 16 is non-zero");
+        // the sizes must agree
+        assert!(lift(&spec, &points[..15], fm).is_err());
+
+        let cfg = ModelConfig { teacher_voxels: 2, ..ModelConfig::tiny() };
+        let lang = Arc::new(Encoded {
+            tokens: vec![0.0; cfg.lang_len * crate::lang::DIM],
+            mask: vec![1.0; cfg.lang_len],
+            sentence: vec![0.0; crate::lang::DIM],
+            n_tokens: cfg.lang_len,
+        });
+        let mut obs = Observer::for_model(&cfg).unwrap();
+        assert!(obs.needs_map());
+        let n3 = cfg.grid.pow(3);
+        let rgb = vec![128u8; 48];
+        let err = obs.observe(&points, &rgb, 1.0, 0, lang.clone()).unwrap_err().to_string();
+        assert!(err.contains("teacher_voxels"), "{err}");
+        let c = crate::teacher::cache::CHANNELS;
+        let big: Vec<half::f16> = (0..c * 4).map(|i| half::f16::from_f32(i as f32)).collect();
+        let fm = FrontMap { data: &big, dims: (c, 2, 2), width: 4, height: 4 };
+        let o = obs.observe_with(&points, &rgb, Some(fm), 1.0, 0, lang).unwrap();
+        assert_eq!(o.voxels.len(), input_channels(&cfg) * n3);
+        let x = ModelInput::stack(std::iter::once(&o), &cfg, &Device::Cpu).unwrap();
+        assert_eq!(x.voxels.dims(), &[1, CHANNELS + c, cfg.grid, cfg.grid, cfg.grid]);
     }
 }

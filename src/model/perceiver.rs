@@ -119,6 +119,9 @@ struct Embedded {
 struct Embedding {
     cfg: ModelConfig,
     patch: Linear,
+    /// `teacher_voxels`: the per-voxel map of the teacher's 112 lifted channels to its features,
+    /// which join the voxel's own channels (`model::input::lift`).
+    lift: Option<Linear>,
     proprio: Linear,
     lang: Linear,
     pos: Tensor,
@@ -134,7 +137,11 @@ impl Embedding {
         let seq = cfg.lang_len + cfg.tokens();
         Ok(Embedding {
             cfg: cfg.clone(),
-            patch: linear(p * p * p * CHANNELS, td / 2, vb.pp("patch"))?,
+            patch: linear(p * p * p * (CHANNELS + cfg.teacher_voxels), td / 2, vb.pp("patch"))?,
+            lift: match cfg.teacher_voxels {
+                0 => None,
+                k => Some(linear(crate::teacher::cache::CHANNELS, k, vb.pp("lift"))?),
+            },
             proprio: linear(4, td / 2, vb.pp("proprio"))?,
             lang: linear(cfg.lang_dim, td, vb.pp("lang"))?,
             pos: vb.get_with_hints((1, seq, td), "pos", INIT)?,
@@ -146,13 +153,20 @@ impl Embedding {
         })
     }
 
-    fn forward(&self, voxels: &Tensor, proprio: &Tensor, lang: &Tensor) -> Result<Embedded> {
+    /// `lifted`: the teacher's `[b, 112, n, n, n]` with `teacher_voxels`.
+    fn forward(&self, voxels: &Tensor, lifted: Option<&Tensor>, proprio: &Tensor, lang: &Tensor) -> Result<Embedded> {
         let c = &self.cfg;
         let (p, f) = (c.patch, CHANNELS);
         let b = voxels.dim(0)?;
         let t = c.tokens();
         // patchify the channel-first grid: [b, f, q, p, q, p, q, p] -> [b, q, q, q, p, p, p, f] -> [b, t, p^3 f]
-        let patches = patchify(voxels, p)?.reshape((b, t, p * p * p * f))?;
+        let mut patches = patchify(voxels, p)?.reshape((b, t, p * p * p * f))?;
+        if let (Some(lift), Some(m)) = (&self.lift, lifted) {
+            let k = c.teacher_voxels;
+            let h = lift_features(lift, &patches.reshape((b * t * p * p * p, f))?, m, p)?.reshape((b, t, p * p * p, k))?;
+            patches =
+                Tensor::cat(&[&patches.reshape((b, t, p * p * p, f))?, &h], 3)?.reshape((b, t, p * p * p * (f + k)))?;
+        }
         let vox_tokens = lrelu(&self.patch.forward(&patches)?)?;
         let proprio = lrelu(&self.proprio.forward(proprio)?)?;
         let prop = proprio.unsqueeze(1)?.broadcast_as((b, t, c.token_dim / 2))?;
@@ -165,6 +179,32 @@ impl Embedding {
         let seq = crate::kernels::add_bias(&seq.reshape((b, sl * sd))?, &pos)?.reshape((b, sl, sd))?;
         Ok(Embedded { patches, vox_tokens, seq, lang, proprio })
     }
+}
+
+/// `teacher_voxels`: each voxel's lifted teacher features (`lifted`, `[b, c, n, n, n]`) through the
+/// learnt map and a leaky ReLU, `[rows, k]` in patch order (`own`: the voxels' own channels,
+/// `[rows, 10]`, in the same order). Only occupied voxels (occupancy, channel 9, above zero) are
+/// read: `lift` writes features nowhere else, so an empty voxel's are zero and its output is
+/// `lrelu(bias)`, the dense map's value, without the matmul over the empty ones (most of the grid).
+fn lift_features(lift: &Linear, own: &Tensor, lifted: &Tensor, p: usize) -> Result<Tensor> {
+    let rows = own.dim(0)?;
+    let dev = own.device();
+    let occupied: Vec<f32> = own.narrow(1, CHANNELS - 1, 1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
+    let idx: Vec<u32> = (0..rows as u32).filter(|&r| occupied[r as usize] > 0.0).collect();
+    let empty: Vec<f32> = occupied.iter().map(|&o| if o > 0.0 { 0.0 } else { 1.0 }).collect();
+    let m = patchify(lifted, p)?.reshape((rows, lifted.dim(1)?))?;
+    let bias = lift.bias().ok_or_else(|| candle_core::Error::Msg("lift: a map without a bias".into()))?;
+    let k = bias.dim(0)?;
+    let empty = Tensor::from_vec(empty, (rows, 1), dev)?.to_dtype(bias.dtype())?;
+    // empty rows: lrelu(bias); occupied rows: 0 * lrelu(bias) + their own value, exactly
+    let base = empty.broadcast_mul(&lrelu(bias)?.reshape((1, k))?)?;
+    if idx.is_empty() {
+        return Ok(base);
+    }
+    let n = idx.len();
+    let idx = Tensor::from_vec(idx, n, dev)?;
+    let h = lrelu(&lift.forward(&m.index_select(&idx, 0)?)?)?;
+    base.index_add(&idx, &h, 0)
 }
 
 /// The translation head's result and what the pooled head reads of it.
@@ -200,7 +240,7 @@ impl TranslationHead {
             skip: match cfg.voxel_skip {
                 0 => None,
                 k => Some((
-                    linear(CHANNELS + cfg.voxel_conv, k, vb.pp("skip.voxel"))?,
+                    linear(CHANNELS + cfg.teacher_voxels + cfg.voxel_conv, k, vb.pp("skip.voxel"))?,
                     linear(td + td / 2, k, vb.pp("skip.gate"))?,
                 )),
             },
@@ -213,7 +253,8 @@ impl TranslationHead {
 
     fn forward(&self, voxels: &Tensor, emb: &Embedded, dec: &Tensor) -> Result<Translated> {
         let c = &self.cfg;
-        let (p, f) = (c.patch, CHANNELS);
+        // the patches hold each voxel's own channels and, with `teacher_voxels`, its lifted features
+        let (p, f) = (c.patch, CHANNELS + c.teacher_voxels);
         let q = c.grid / p;
         let t = c.tokens();
         let b = voxels.dim(0)?;
@@ -437,11 +478,18 @@ impl PerceiverIO {
         let c = &self.cfg;
         let (b, ch, nx, ny, nz) = voxels.dims5()?;
         let n = c.grid;
-        if ch != CHANNELS || nx != n || ny != n || nz != n {
-            candle_core::bail!("voxels: got [{b}, {ch}, {nx}, {ny}, {nz}], want [b, {CHANNELS}, {n}, {n}, {n}]");
+        let want = super::input::input_channels(c);
+        if ch != want || nx != n || ny != n || nz != n {
+            candle_core::bail!("voxels: got [{b}, {ch}, {nx}, {ny}, {nz}], want [b, {want}, {n}, {n}, {n}]");
         }
+        // with `teacher_voxels` the lifted teacher features follow the grid's channels
+        let (voxels, lifted) = if ch > CHANNELS {
+            (&voxels.narrow(1, 0, CHANNELS)?.contiguous()?, Some(voxels.narrow(1, CHANNELS, ch - CHANNELS)?.contiguous()?))
+        } else {
+            (voxels, None)
+        };
         // inputs -> tokens -> latents (cross-attention, self-attention) -> decoded tokens -> heads
-        let emb = self.embedding.forward(voxels, proprio, lang)?;
+        let emb = self.embedding.forward(voxels, lifted.as_ref(), proprio, lang)?;
         let (x, codes) = self.initial_latents(b, codes)?;
         let mut x = self.cross.forward(&x, Some(&emb.seq), codes)?;
         let mut latents = vec![x.clone()];

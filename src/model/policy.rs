@@ -27,6 +27,9 @@ pub struct Policy {
     pub ssr: Option<super::ssr::Ssr>,
     /// Where its weights live (`--device`); inputs are stacked there.
     pub device: Device,
+    /// With `teacher_voxels`: the teacher whose front-camera map a closed-loop step lifts into the
+    /// grid (`Policy::with_lifter`); training reads the cached maps instead.
+    pub lifter: Option<std::sync::Arc<crate::teacher::cache::Teacher>>,
 }
 
 /// SEP's cosine threshold (paper: delta = 0.8).
@@ -44,7 +47,32 @@ impl Policy {
         let map = VarMap::new();
         let model = PerceiverIO::new(cfg, kind, seeded_builder(&map, seed, DType::F32, dev))?;
         let bank = (kind == ModelKind::Sep).then(|| SkillBank::new(cfg.bank_slots, cfg.lang_dim, DELTA));
-        Ok(Policy { cfg: cfg.clone(), map, model, kind, bank, ssr: None, device: dev.clone() })
+        Ok(Policy { cfg: cfg.clone(), map, model, kind, bank, ssr: None, device: dev.clone(), lifter: None })
+    }
+
+    /// With `teacher_voxels`, the teacher from `cache` (fetched there when missing, hash-checked)
+    /// for closed-loop steps; unchanged without.
+    pub fn with_lifter(mut self, cache: &Path) -> anyhow::Result<Policy> {
+        if self.cfg.teacher_voxels > 0 && self.lifter.is_none() {
+            self.lifter = Some(std::sync::Arc::new(crate::teacher::cache::Teacher::load(cache)?));
+        }
+        Ok(self)
+    }
+
+    /// The teacher's map of a front image (`rgb`, `width x height`) as the observations take it
+    /// (over SSR's divisor), when the model lifts one (`teacher_voxels`); `None` otherwise.
+    pub fn front_map(&self, rgb: &[u8], width: usize, height: usize) -> anyhow::Result<Option<Vec<half::f16>>> {
+        if self.cfg.teacher_voxels == 0 {
+            return Ok(None);
+        }
+        let Some(t) = &self.lifter else {
+            anyhow::bail!("this policy lifts the teacher's features (teacher_voxels) but was built without its teacher")
+        };
+        if width != height {
+            anyhow::bail!("the lifted features need a square front image, got {width} x {height}");
+        }
+        let inv = 1.0 / crate::teacher::cache::SCALE;
+        Ok(Some(t.maps(rgb, 1, width)?.into_iter().map(|x| half::f16::from_f32(x * inv)).collect()))
     }
 
     /// Add SSR's NeRF head of `nerf`'s sizes (its weights seeded by `seed` and their names, as

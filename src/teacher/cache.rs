@@ -169,22 +169,66 @@ pub fn episode_maps(
         bail!("{}: SSR's teacher needs the NeRF views, which this episode does not hold", file.display());
     }
     let want = header(&crate::lang::sha256_hex(bytes), &f.steps);
-    let path = cache_path(file);
+    cached(teacher, &cache_path(file), want, &f.steps, nv, s, &f.view_rgb)
+}
+
+/// Where the cache of the front camera's maps of `episode` lives (`teacher_voxels`).
+pub fn front_cache_path(episode: &Path) -> PathBuf {
+    let dir = episode.parent().unwrap_or(Path::new("."));
+    dir.join("teacher").join(format!("{NAME}-b{BLOCK}-front")).join(episode.file_name().unwrap_or_default())
+}
+
+/// The teacher's maps of the front camera's image at every recorded frame of the episode
+/// (`[frames, 1, c, h, w]`; 16 x 16 for the 128-pixel camera), cached as [`episode_maps`]' are,
+/// in a folder of their own: what `teacher_voxels` lifts into the grid.
+pub fn front_maps(
+    teacher: &LazyTeacher,
+    file: &Path,
+    bytes: &[u8],
+    ep: &crate::data::episode::Episode,
+) -> Result<(EpisodeMaps, Origin)> {
+    let f = &ep.frames;
+    if f.width != f.height || f.rgb.len() != f.steps.len() * f.width * f.height * 3 {
+        bail!(
+            "{}: the front camera's frames are {} x {} with {} bytes for {} frames; the teacher's lifted features need square images",
+            file.display(),
+            f.width,
+            f.height,
+            f.rgb.len(),
+            f.steps.len()
+        );
+    }
+    let mut want = header(&crate::lang::sha256_hex(bytes), &f.steps);
+    want.insert("images".to_string(), "front".to_string());
+    cached(teacher, &front_cache_path(file), want, &f.steps, 1, f.width, &f.rgb)
+}
+
+/// The maps of `views` `s x s` images a frame (`rgb`, frame after frame) from the cache at `path`
+/// when its header is `want`, else computed and written there.
+fn cached(
+    teacher: &LazyTeacher,
+    path: &Path,
+    want: HashMap<String, String>,
+    steps: &[usize],
+    views: usize,
+    s: usize,
+    rgb: &[u8],
+) -> Result<(EpisodeMaps, Origin)> {
     if path.exists() {
-        let stored = std::fs::read(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        if let Some(maps) = read(&stored, &path, &want, f.steps.clone(), nv)? {
+        let stored = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
+        if let Some(maps) = read(&stored, path, &want, steps.to_vec(), views)? {
             return Ok((maps, Origin::Read));
         }
     }
     let t = teacher.get()?;
     let side = Teacher::side(s);
-    let mut data = Vec::with_capacity(f.steps.len() * nv * t.channels() * side * side);
-    let per_frame = nv * s * s * 3;
-    for i in 0..f.steps.len() {
-        data.extend(t.maps(&f.view_rgb[i * per_frame..(i + 1) * per_frame], nv, s)?.into_iter().map(f16::from_f32));
+    let mut data = Vec::with_capacity(steps.len() * views * t.channels() * side * side);
+    let per_frame = views * s * s * 3;
+    for i in 0..steps.len() {
+        data.extend(t.maps(&rgb[i * per_frame..(i + 1) * per_frame], views, s)?.into_iter().map(f16::from_f32));
     }
-    let maps = EpisodeMaps { steps: f.steps.clone(), views: nv, dims: (t.channels(), side, side), data };
-    write(&maps, &path, want)?;
+    let maps = EpisodeMaps { steps: steps.to_vec(), views, dims: (t.channels(), side, side), data };
+    write(&maps, path, want)?;
     Ok((maps, Origin::Built))
 }
 

@@ -31,6 +31,9 @@ pub struct Obs {
     pub rgb: Vec<u8>,
     pub views: Vec<u8>,
     pub sem: Vec<half::f16>,
+    /// With `teacher_voxels`: the teacher's map of the front image (`[c, h, w]`, over SSR's
+    /// divisor; `TrainEpisode::front`), empty without.
+    pub front: Vec<half::f16>,
 }
 
 /// The ring of NeRF views of an episode (kept with SSR): their side in pixels and cameras.
@@ -67,22 +70,26 @@ pub struct TrainEpisode {
     pub pairs: Vec<Pair>,
     /// The NeRF views, when kept (SSR).
     pub ring: Option<ViewRing>,
+    /// `(c, h, w)` of the front maps when the observations hold them (`teacher_voxels`).
+    pub front: Option<(usize, usize, usize)>,
 }
 
 impl TrainEpisode {
     /// The episode as training reads it; with `views`, its NeRF views at the observed steps too.
     pub fn from_episode(ep: &Episode, file: &Path) -> Result<TrainEpisode> {
-        Self::from_episode_with(ep, file, 0, None, crate::data::KeyframeRule::All)
+        Self::from_episode_with(ep, file, 0, None, None, crate::data::KeyframeRule::All)
     }
 
     /// [`TrainEpisode::from_episode`], keeping `views` of the NeRF views (evenly spaced over the
-    /// ring; 0: none) and, given the episode's teacher maps, those views' maps; its pairs target
-    /// the keyframes `rule` keeps.
+    /// ring; 0: none) and, given the episode's teacher maps, those views' maps, and given its
+    /// front maps (`teacher_voxels`) each observation's; its pairs target the keyframes `rule`
+    /// keeps.
     pub fn from_episode_with(
         ep: &Episode,
         file: &Path,
         views: usize,
         maps: Option<&crate::teacher::cache::EpisodeMaps>,
+        front: Option<&crate::teacher::cache::EpisodeMaps>,
         rule: crate::data::KeyframeRule,
     ) -> Result<TrainEpisode> {
         let f = &ep.frames;
@@ -125,6 +132,16 @@ impl TrainEpisode {
                 }
                 None => Vec::new(),
             };
+            let front = match front {
+                Some(m) => {
+                    let Some(mi) = m.steps.iter().position(|&s| s == step) else {
+                        bail!("{}: the teacher's front cache has no map of step {step}", file.display());
+                    };
+                    let inv = 1.0 / crate::teacher::cache::SCALE;
+                    m.map(mi, 0).iter().map(|x| half::f16::from_f32(x.to_f32() * inv)).collect()
+                }
+                None => Vec::new(),
+            };
             obs.push(Obs {
                 step,
                 depth: f.depth[i * px..(i + 1) * px].to_vec(),
@@ -135,6 +152,7 @@ impl TrainEpisode {
                     .copied()
                     .collect(),
                 sem,
+                front,
             });
         }
         let ring = (views > 0).then(|| ViewRing {
@@ -154,12 +172,23 @@ impl TrainEpisode {
             obs,
             pairs,
             ring,
+            front: front.map(|m| m.dims),
         })
     }
 
     fn obs_at(&self, step: usize) -> &Obs {
         let i = self.obs.binary_search_by_key(&step, |o| o.step).expect("observations cover every pair");
         &self.obs[i]
+    }
+
+    /// The front map of an observation, when the episode keeps them (`teacher_voxels`).
+    pub fn front_map<'a>(&self, o: &'a Obs) -> Option<crate::model::input::FrontMap<'a>> {
+        self.front.map(|dims| crate::model::input::FrontMap {
+            data: &o.front,
+            dims,
+            width: self.camera.intrinsics.width,
+            height: self.camera.intrinsics.height,
+        })
     }
 
     /// World points of an observation (NaN where nothing was seen).
@@ -208,21 +237,27 @@ pub fn episode_files(data: &Path, skill: &str, n: usize) -> Result<Vec<PathBuf>>
 /// out with a note on stderr, as RLBench's `get_demos` drops a failed attempt: the skill trains
 /// on the successful ones among its first `n`.
 pub fn load_skill(data: &Path, skill: &str, n: usize, threads: usize) -> Result<SkillData> {
-    load_skill_with(data, skill, n, threads, 0, None, crate::data::KeyframeRule::All)
+    load_skill_with(data, skill, n, threads, &Keep::default())
 }
 
-/// [`load_skill`], keeping `views` of each frame's NeRF views (SSR; 0: none) and, with `teacher`,
-/// their feature maps from each episode's teacher cache (built where missing or stale, with a note
-/// on stderr: `teacher::cache`); the pairs target the keyframes `rule` keeps.
-pub fn load_skill_with(
-    data: &Path,
-    skill: &str,
-    n: usize,
-    threads: usize,
-    views: usize,
-    teacher: Option<&crate::teacher::cache::LazyTeacher>,
-    rule: crate::data::KeyframeRule,
-) -> Result<SkillData> {
+/// What [`load_skill_with`] keeps of each episode beyond the front camera's depth and colour.
+#[derive(Default)]
+pub struct Keep<'a> {
+    /// NeRF views of each frame (SSR; 0: none).
+    pub views: usize,
+    /// With `views`: their teacher maps from this teacher's cache (SSR's semantic targets).
+    pub ring_teacher: Option<&'a crate::teacher::cache::LazyTeacher>,
+    /// The front camera's teacher maps from this teacher's cache (`teacher_voxels`).
+    pub front_teacher: Option<&'a crate::teacher::cache::LazyTeacher>,
+    /// Which keyframes the pairs target.
+    pub rule: crate::data::KeyframeRule,
+}
+
+/// [`load_skill`], keeping what `keep` names: the NeRF views and their maps, the front maps, from
+/// each episode's teacher caches (built where missing or stale, with a note on stderr:
+/// `teacher::cache`); the pairs target the keyframes `keep.rule` keeps.
+pub fn load_skill_with(data: &Path, skill: &str, n: usize, threads: usize, keep: &Keep) -> Result<SkillData> {
+    let views = keep.views;
     let files = episode_files(data, skill, n)?;
     let built = std::sync::atomic::AtomicUsize::new(0);
     let started = std::time::Instant::now();
@@ -237,17 +272,28 @@ pub fn load_skill_with(
             eprintln!("note: {} is a failed demonstration (the expert missed); not trained on", f.display());
             return Ok(None);
         }
-        let maps = match teacher.filter(|_| views > 0) {
+        let count = |origin| {
+            if origin == crate::teacher::cache::Origin::Built {
+                built.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            }
+        };
+        let maps = match keep.ring_teacher.filter(|_| views > 0) {
             Some(t) => {
                 let (m, origin) = crate::teacher::cache::episode_maps(t, f, &bytes, &ep)?;
-                if origin == crate::teacher::cache::Origin::Built {
-                    built.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                }
+                count(origin);
                 Some(m)
             }
             None => None,
         };
-        TrainEpisode::from_episode_with(&ep, f, views, maps.as_ref(), rule).map(Some)
+        let front = match keep.front_teacher {
+            Some(t) => {
+                let (m, origin) = crate::teacher::cache::front_maps(t, f, &bytes, &ep)?;
+                count(origin);
+                Some(m)
+            }
+            None => None,
+        };
+        TrainEpisode::from_episode_with(&ep, f, views, maps.as_ref(), front.as_ref(), keep.rule).map(Some)
     })
     .into_iter()
     .collect::<Result<Vec<_>>>()?;
@@ -256,7 +302,11 @@ pub fn load_skill_with(
         eprintln!(
             "teacher: computed the feature maps of {built} episode(s) of {skill} in {:.1} s (cached under {})",
             started.elapsed().as_secs_f64(),
-            crate::teacher::cache::cache_path(&files[0]).parent().map(|p| p.display().to_string()).unwrap_or_default()
+            crate::teacher::cache::cache_path(&files[0])
+                .parent()
+                .and_then(|p| p.parent())
+                .map(|p| p.display().to_string())
+                .unwrap_or_default()
         );
     }
     let episodes: Vec<TrainEpisode> = episodes.into_iter().flatten().collect();
@@ -328,7 +378,8 @@ impl Batcher {
         let Some(target) = bins.discretize(&action) else {
             bail!("{}: a keyframe target at {:?} lies outside the workspace grid", ep.file.display(), action.position);
         };
-        let obs = self.observer.observe(&points, &o.rgb, pair.open_amount, pair.t, enc.encode(&ep.instruction)?)?;
+        let lang = enc.encode(&ep.instruction)?;
+        let obs = self.observer.observe_with(&points, &o.rgb, ep.front_map(o), pair.open_amount, pair.t, lang)?;
         let rays = match (&ep.ring, self.ssr_rays) {
             (Some(ring), n) if n > 0 => Some(pick_rays(rng, ring, o, n, frame.as_ref())),
             _ => None,

@@ -66,6 +66,20 @@ impl GridSpec {
     pub fn is_empty(&self) -> bool {
         self.size == 0
     }
+
+    /// The flat C-order index of the voxel holding world point `p`, as [`VoxelGrid::voxelize`]
+    /// places it (the same arithmetic); `None` outside the bounds or for NaN.
+    pub fn voxel_of(&self, p: [f32; 3]) -> Option<usize> {
+        let n = self.size;
+        let [x0, y0, z0] = self.min();
+        let inv = 1.0 / self.resolution();
+        let nf = n as f32;
+        let (fx, fy, fz) = ((p[0] - x0) * inv, (p[1] - y0) * inv, (p[2] - z0) * inv);
+        if !(fx >= 0.0 && fx < nf && fy >= 0.0 && fy < nf && fz >= 0.0 && fz < nf) {
+            return None;
+        }
+        Some((fx as i32 as usize * n + fy as i32 as usize) * n + fz as i32 as usize)
+    }
 }
 
 /// A reusable voxeliser for one grid.
