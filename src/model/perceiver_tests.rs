@@ -32,7 +32,9 @@ fn batch(cfg: &ModelConfig, b: usize, dev: &Device) -> (Tensor, Tensor, Tensor, 
 
 /// Central differences (f64, step 1e-6) against autograd for every `step`-th entry (about
 /// `per_var` a variable) of the variables `keep` selects; a variable without a gradient fails
-/// unless `missing_ok`. Returns how many entries were checked.
+/// unless `missing_ok`. An entry whose step crosses a leaky ReLU's kink somewhere in the model
+/// (its two one-sided differences disagree, which no smooth loss does at this step) is skipped,
+/// not compared. Returns how many entries were checked.
 fn check_grads(
     map: &VarMap,
     loss_of: &dyn Fn() -> Tensor,
@@ -62,8 +64,13 @@ fn check_grads(
                 var.set(&Tensor::from_vec(x, shape.clone(), &dev).unwrap()).unwrap();
                 loss_of().to_scalar::<f64>().unwrap()
             };
-            let numeric = (at(h) - at(-h)) / (2.0 * h);
+            let (up, mid, down) = (at(h), at(0.0), at(-h));
+            let numeric = (up - down) / (2.0 * h);
             var.set(&Tensor::from_vec(base.clone(), shape.clone(), &dev).unwrap()).unwrap();
+            let (right, left) = ((up - mid) / h, (mid - down) / h);
+            if (right - left).abs() > 1e-4 * (1.0 + right.abs()) {
+                continue;
+            }
             let err = (numeric - g[i]).abs() / (1.0 + numeric.abs());
             assert!(err < 1e-6, "{name}[{i}]: autograd {} vs finite difference {numeric}", g[i]);
             checked += 1;

@@ -294,6 +294,14 @@ mod tests {
             other.insert(k.into(), v.into());
             assert!(read(&bytes, &path, &other, vec![0, 5], 3).unwrap().is_none(), "{k}");
         }
+        // the front camera's maps live in a folder of their own, and a header without their
+        // `images` entry (the ring's) is stale for them
+        let front = front_cache_path(&path);
+        assert_ne!(front, cache_path(&path));
+        assert!(front.to_string_lossy().contains("-front"));
+        let mut front_want = want.clone();
+        front_want.insert("images".into(), "front".into());
+        assert!(read(&bytes, &path, &front_want, vec![0, 5], 3).unwrap().is_none());
         let err = read(b"not a cache", &path, &want, vec![0, 5], 3).unwrap_err().to_string();
         assert!(err.contains("not a teacher cache"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
