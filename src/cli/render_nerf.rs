@@ -117,16 +117,8 @@ pub fn run(
         Some(b) => Some(Codes::new(&[b.route(&lang.sentence).map_or(0, |r| r.code)], &dev)?),
         None => None,
     };
-    let map = policy.front_map(&front.rgb, front.width, front.height)?;
-    let side = crate::teacher::cache::Teacher::side(front.width);
-    let lifted = map.as_deref().map(|data| crate::model::input::FrontMap {
-        data,
-        dims: (crate::teacher::cache::CHANNELS, side, side),
-        width: front.width,
-        height: front.height,
-    });
     let points = rig.front.world_points(&front);
-    let obs = Observer::for_model(&policy.cfg)?.observe_with(&points, &front.rgb, lifted, 1.0, 0, lang)?;
+    let obs = policy.observe_frame(&mut Observer::for_model(&policy.cfg)?, &front, &points, 1.0, 0, lang)?;
     let x = ModelInput::stack(std::iter::once(&obs), &policy.cfg, &dev)?;
     let q = policy.forward(&x, codes.as_ref(), None)?;
     let feats = q.features.as_ref().context("the policy gave no features")?;

@@ -21,7 +21,6 @@ use crate::model::input::Observer;
 use crate::model::policy::Policy;
 use crate::sim::tasks::SkillSpec;
 use crate::sim::{CameraRig, Frame, Renderer};
-use crate::teacher::cache::Teacher;
 use anyhow::Result;
 use serde::{Deserialize, Serialize};
 
@@ -95,15 +94,8 @@ pub fn rollout(
     for t in 0..max_actions {
         renderer.render(&ep.world, &rig.front, &mut frame);
         let points = rig.front.world_points(&frame);
-        let map = policy.front_map(&frame.rgb, frame.width, frame.height)?;
-        let front = map.as_deref().map(|data| crate::model::input::FrontMap {
-            data,
-            dims: (crate::teacher::cache::CHANNELS, Teacher::side(frame.width), Teacher::side(frame.width)),
-            width: frame.width,
-            height: frame.height,
-        });
         let open = ep.world.gripper.open_amount();
-        let obs = observer.observe_with(&points, &frame.rgb, front, open, t, lang.clone())?;
+        let obs = policy.observe_frame(&mut observer, &frame, &points, open, t, lang.clone())?;
         let action = policy.act(&obs, slot)?.action;
         outcome.actions = t + 1;
         let stepped = match film.as_deref_mut() {

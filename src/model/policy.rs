@@ -59,6 +59,28 @@ impl Policy {
         Ok(self)
     }
 
+    /// The observation of a rendered front-camera `frame` (its world `points`), with the
+    /// teacher's map of it lifted in when the model takes one (`teacher_voxels`).
+    pub fn observe_frame(
+        &self,
+        observer: &mut super::input::Observer,
+        frame: &crate::sim::Frame,
+        points: &[[f32; 3]],
+        open_amount: f32,
+        t: usize,
+        lang: std::sync::Arc<crate::lang::Encoded>,
+    ) -> anyhow::Result<Observation> {
+        let map = self.front_map(&frame.rgb, frame.width, frame.height)?;
+        let side = crate::teacher::cache::Teacher::side(frame.width);
+        let lifted = map.as_deref().map(|data| super::input::FrontMap {
+            data,
+            dims: (crate::teacher::cache::CHANNELS, side, side),
+            width: frame.width,
+            height: frame.height,
+        });
+        observer.observe_with(points, &frame.rgb, lifted, open_amount, t, lang)
+    }
+
     /// The teacher's map of a front image (`rgb`, `width x height`) as the observations take it
     /// (over SSR's divisor), when the model lifts one (`teacher_voxels`); `None` otherwise.
     pub fn front_map(&self, rgb: &[u8], width: usize, height: usize) -> anyhow::Result<Option<Vec<half::f16>>> {
