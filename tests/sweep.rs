@@ -282,6 +282,27 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
         assert_eq!(got, want, "{shared}: the files of {alone}");
     }
 
+    // a setting whose later stages differ (as kitchen-5-5 beside kitchen-5-1) trains the same first
+    // stage: a sweep beside tiny-sweep's runs takes it and ends with the files of a run that
+    // trained it itself
+    let later = SETTING
+        .replace("name = \"tiny-sweep\"", "name = \"tiny-later\"")
+        .replace("step = 2", "step = 1")
+        .replace("step_iterations = 5", "step_iterations = 4");
+    std::fs::write(dir.join("later.toml"), later).unwrap();
+    let o = nbagent(
+        &["sweep", "--settings", "later.toml", "--methods", "er", "--runs", "later-alone", "--no-share-first-stage"],
+        dir,
+    );
+    assert!(o.status.success() && !text(&o).contains("first stage taken"), "{}", text(&o));
+    let o = nbagent(&["sweep", "--settings", "later.toml", "--methods", "er", "--runs", "alone"], dir);
+    assert!(o.status.success() && text(&o).contains("first stage taken from"), "{}", text(&o));
+    let mut got = snapshot(&dir.join("alone/tiny-later-er-seed0"));
+    let mut want = snapshot(&dir.join("later-alone/tiny-later-er-seed0"));
+    assert!(got.remove(&PathBuf::from("first_stage.json")).is_some());
+    want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
+    assert_eq!(got, want, "tiny-later: the files of the run that trained its own first stage");
+
     // a donor whose bits differ (its logged loss changed) is compared and not taken
     let bad = dir.join("tampered/tiny-sweep-er-seed0");
     std::fs::create_dir_all(&bad).unwrap();

@@ -9,9 +9,12 @@
 //! stage between methods for this reason; here a run takes it from another run with its key
 //! instead of training it again, which saves 6,000 of kitchen-5-1's 16,000 iterations a run.
 //!
+//! The donor may also be a run of another setting whose first stage is this one's (the same keys
+//! but those of the later stages: kitchen-5-5 takes kitchen-5-1's, living-6-2 living-6-3's).
+//!
 //! The bits are not taken on trust. The donor must be a run of the same setting (every key but
-//! the method, the methods' tables and the memory size), of a method with the same first-stage
-//! key, with that stage finished and evaluated, trained on the same SIMD level, thread count and
+//! the method, the methods' tables, the memory size and the later stages), of a method with the
+//! same first-stage key, with that stage finished and evaluated, trained on the same SIMD level, thread count and
 //! device. The recipient
 //! then trains its own first [`verify_iterations`] iterations and compares every logged loss term,
 //! learning rate and gradient norm with the donor's log, exactly; only if all agree does it copy
@@ -59,13 +62,23 @@ pub fn verify_iterations(setting: &Setting) -> Option<u64> {
     (v >= every && v < n).then_some(v)
 }
 
+/// Keys of a setting that describe only what comes after its first stage (or only name it): two
+/// settings that differ in them alone train the same first stage (kitchen-5-1 and kitchen-5-5,
+/// living-6-3 and living-6-2 in task order 1). `stages` is compared by its first entry.
+const LATER_STAGES_ONLY: [&str; 6] = ["name", "description", "skills", "step", "step_iterations", "orders"];
+
 /// The setting as JSON without what does not reach a first stage beyond the method's key: the
-/// method, every method's table (what of them does is in the key) and the memory size (read from
-/// the second stage on).
+/// method, every method's table (what of them does is in the key), the memory size (read from
+/// the second stage on) and [`LATER_STAGES_ONLY`], with the stages cut to the first.
 fn first_stage_part(setting: &Setting) -> Result<serde_json::Map<String, serde_json::Value>> {
     let tables: Vec<&str> = crate::strategy::METHODS.iter().flat_map(|m| m.options.iter().map(|o| o.0)).collect();
     let serde_json::Value::Object(mut o) = serde_json::to_value(setting)? else { bail!("a setting is a JSON object") };
-    o.retain(|k, _| k != "method" && k != "memory" && !tables.contains(&k.as_str()));
+    o.retain(|k, _| {
+        k != "method" && k != "memory" && !tables.contains(&k.as_str()) && !LATER_STAGES_ONLY.contains(&k.as_str())
+    });
+    if let Some(serde_json::Value::Array(stages)) = o.get_mut("stages") {
+        stages.truncate(1);
+    }
     Ok(o)
 }
 
@@ -156,7 +169,7 @@ fn sharers(setting: &Setting) -> String {
 }
 
 /// A donor for the run of `setting` in `own` among the other run directories beside it: the first
-/// in name order that [`check`] accepts. Candidates of the same setting name and seed that it
+/// in name order that [`check`] accepts. Candidates with the same first stage and seed that it
 /// refuses are reported with the reason.
 pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label: &str) -> Option<Donor> {
     if !crate::strategy::for_method(setting).is_ok_and(|s| s.first_stage().is_some())
@@ -185,9 +198,10 @@ pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label
     None
 }
 
-/// Is run `dir` one that could give `setting` its first stage, before the checks: the same
-/// setting name and seed, a method with the same first-stage key, and that stage finished (a
-/// run of another method, or one still in its first stage, is passed over without a word)?
+/// Is run `dir` one that could give `setting` its first stage, before the checks: the same first
+/// stage (the setting but its later stages, [`first_stage_part`]) and seed, a method with the
+/// same first-stage key, and that stage finished (a run of another setting or method, or one
+/// still in its first stage, is passed over without a word)?
 fn is_candidate(dir: &Path, setting: &Setting, key: Option<&str>) -> bool {
     let Ok(text) = std::fs::read_to_string(dir.join("setting.json")) else { return false };
     let Ok(stored) = crate::strategy::stored_setting(&text, &crate::config::Source(dir.join("setting.json"))) else {
@@ -195,7 +209,8 @@ fn is_candidate(dir: &Path, setting: &Setting, key: Option<&str>) -> bool {
     };
     let theirs = crate::strategy::for_method(&stored).ok().and_then(|s| s.first_stage());
     let ck = checkpoint::stage_dir(dir, 0, setting.stages[0].iterations);
-    stored.name == setting.name
+    let same_first = matches!((first_stage_part(&stored), first_stage_part(setting)), (Ok(a), Ok(b)) if a == b);
+    same_first
         && stored.seed == setting.seed
         && theirs.is_some()
         && theirs.as_deref() == key
@@ -270,6 +285,7 @@ pub fn adopt(run: &mut Run, donor: &Donor, v: u64) -> Result<bool> {
     // evaluation yet (this run evaluates the stage itself), this run's method
     let mut st = checkpoint::read_state(&to)?;
     st.method = run.setting.method.clone();
+    st.setting = run.setting.name.clone();
     st.stage_done = false;
     let get = |k: &str| st.extra.get(k).cloned().unwrap_or(serde_json::Value::Null);
     st.extra = serde_json::json!({
