@@ -33,17 +33,37 @@ pub fn proprio(open_amount: f32, t: usize) -> [f32; 4] {
 /// One step as the policy reads it.
 #[derive(Debug, Clone)]
 pub struct Observation {
-    /// `[10, n, n, n]`, channel-first (`voxel::VoxelGrid`); with `teacher_voxels` the lifted map
-    /// `[112, n, n, n]` follows ([`lift`]).
+    /// `[10, n, n, n]`, channel-first (`voxel::VoxelGrid`).
     pub voxels: Vec<f32>,
     pub proprio: [f32; 4],
     pub lang: Arc<Encoded>,
+    /// With `teacher_voxels`: the teacher's features of the occupied voxels ([`lift`]).
+    pub lifted: Option<Lifted>,
 }
 
-/// Channels of the model's voxel input: the grid's 10, and with `teacher_voxels` the teacher's
-/// 112 per voxel after them ([`lift`]).
-pub fn input_channels(cfg: &ModelConfig) -> usize {
-    CHANNELS + if cfg.teacher_voxels > 0 { crate::teacher::cache::CHANNELS } else { 0 }
+/// The teacher's features lifted into a grid ([`lift`]): the occupied voxels (flat C-order
+/// indices, in the order first seen) and each one's `c` features. Every other voxel's are zero.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Lifted {
+    pub voxels: Vec<u32>,
+    pub feats: Vec<f32>,
+}
+
+/// A batch's lifted features as the model takes them: `rows` (`[m]`, u32) index the batch's
+/// voxels in patch order (`b * n^3` rows: sample, token, voxel in the token, as the patch
+/// embedding's rows), `feats` (`[m, c]`) their features.
+#[derive(Debug, Clone)]
+pub struct LiftedBatch {
+    pub rows: Tensor,
+    pub feats: Tensor,
+}
+
+/// The row of voxel `v` (flat C-order index into an `n^3` grid) among a sample's patch-order
+/// rows (`model::grid::patchify`'s order).
+pub fn patch_row(v: usize, n: usize, p: usize) -> usize {
+    let q = n / p;
+    let (x, y, z) = (v / (n * n), (v / n) % n, v % n);
+    (((((x / p) * q + y / p) * q + z / p) * p + x % p) * p + y % p) * p + z % p
 }
 
 /// The teacher's feature map of one front-camera image (`teacher_voxels`): `[c, h, w]` row-major,
@@ -59,8 +79,8 @@ pub struct FrontMap<'a> {
 /// The map lifted into the grid: each pixel's point (`points`, row-major over the image, NaN
 /// where nothing was seen) takes the map's bilinear value at the pixel's centre (cells' values at
 /// their centres, clamped at the border, as `teacher::feature_at`), and each voxel the mean over
-/// its points, the scatter-mean of the colours: `[c, n^3]`, zero in empty voxels.
-pub fn lift(spec: &GridSpec, points: &[[f32; 3]], map: FrontMap) -> Result<Vec<f32>> {
+/// its points, the scatter-mean of the colours; the voxels without a point have none.
+pub fn lift(spec: &GridSpec, points: &[[f32; 3]], map: FrontMap) -> Result<Lifted> {
     let (c, h, w) = map.dims;
     if map.data.len() != c * h * w || points.len() != map.width * map.height || h == 0 || w == 0 {
         bail!(
@@ -113,13 +133,12 @@ pub fn lift(spec: &GridSpec, points: &[[f32; 3]], map: FrontMap) -> Result<Vec<f
             }
         }
     }
-    let mut out = vec![0.0; c * nn];
-    for (k, &v) in voxels.iter().enumerate() {
-        for ch in 0..c {
-            out[ch * nn + v] = sums[k * c + ch] / counts[k];
+    for (k, n) in counts.iter().enumerate() {
+        for s in &mut sums[k * c..(k + 1) * c] {
+            *s /= n;
         }
     }
-    Ok(out)
+    Ok(Lifted { voxels: voxels.into_iter().map(|v| v as u32).collect(), feats: sums })
 }
 
 /// Makes observations on the model's grid (it holds the voxeliser's buffers).
@@ -168,22 +187,24 @@ impl Observer {
         t: usize,
         lang: Arc<Encoded>,
     ) -> Result<Observation> {
-        let mut voxels = self.grid.voxelize(points, rgb)?.to_vec();
-        if self.lifted {
-            let Some(map) = map else {
-                bail!("this model lifts the teacher's features into its voxels (teacher_voxels): an observation needs the front camera's map")
-            };
-            voxels.extend(lift(&self.grid.spec, points, map)?);
-        }
-        Ok(Observation { voxels, proprio: proprio(open_amount, t), lang })
+        let voxels = self.grid.voxelize(points, rgb)?.to_vec();
+        let lifted = match (self.lifted, map) {
+            (false, _) => None,
+            (true, Some(map)) => Some(lift(&self.grid.spec, points, map)?),
+            (true, None) => bail!(
+                "this model lifts the teacher's features into its voxels (teacher_voxels): an observation needs the front camera's map"
+            ),
+        };
+        Ok(Observation { voxels, proprio: proprio(open_amount, t), lang, lifted })
     }
 }
 
 /// A batch of observations as the model takes it.
 pub struct ModelInput {
-    /// `[b, 10, n, n, n]`, or `[b, 122, n, n, n]` with `teacher_voxels` (the lifted map after the
-    /// grid's channels).
+    /// `[b, 10, n, n, n]`.
     pub voxels: Tensor,
+    /// With `teacher_voxels`: the teacher's lifted features of the batch's occupied voxels.
+    pub lifted: Option<LiftedBatch>,
     /// `[b, 4]`.
     pub proprio: Tensor,
     /// `[b, lang_len, 384]`.
@@ -198,8 +219,9 @@ impl ModelInput {
     ) -> Result<Self> {
         let b = obs.len();
         let n = cfg.grid;
-        let ch = input_channels(cfg);
+        let ch = CHANNELS;
         let mut voxels = Vec::with_capacity(b * ch * n * n * n);
+        let (mut rows, mut feats) = (Vec::new(), Vec::new());
         let mut prop = Vec::with_capacity(b * 4);
         let mut lang = Vec::with_capacity(b * cfg.lang_len * crate::lang::DIM);
         for o in obs {
@@ -210,10 +232,32 @@ impl ModelInput {
                 bail!("language features of length {} for a model of lang_len {}", o.lang.mask.len(), cfg.lang_len);
             }
             voxels.extend_from_slice(&o.voxels);
+            match (&o.lifted, cfg.teacher_voxels > 0) {
+                (Some(l), true) => {
+                    let base = (voxels.len() / ch) - n * n * n;
+                    rows.extend(l.voxels.iter().map(|&v| (base + patch_row(v as usize, n, cfg.patch)) as u32));
+                    feats.extend_from_slice(&l.feats);
+                }
+                (None, true) => {
+                    bail!("this model lifts the teacher's features (teacher_voxels): an observation without them")
+                }
+                _ => {}
+            }
             prop.extend_from_slice(&o.proprio);
             lang.extend_from_slice(&o.lang.tokens);
         }
+        let lifted = if cfg.teacher_voxels > 0 {
+            let c = crate::teacher::cache::CHANNELS;
+            if feats.len() != rows.len() * c {
+                bail!("lifted features: {} values for {} voxels of {c} channels", feats.len(), rows.len());
+            }
+            let m = rows.len();
+            Some(LiftedBatch { rows: Tensor::from_vec(rows, m, dev)?, feats: Tensor::from_vec(feats, (m, c), dev)? })
+        } else {
+            None
+        };
         Ok(ModelInput {
+            lifted,
             voxels: Tensor::from_vec(voxels, (b, ch, n, n, n), dev)?,
             proprio: Tensor::from_vec(prop, (b, 4), dev)?,
             lang: Tensor::from_vec(lang, (b, cfg.lang_len, crate::lang::DIM), dev)?,
@@ -280,7 +324,12 @@ mod tests {
             sentence: vec![0.0; crate::lang::DIM],
             n_tokens: cfg.lang_len,
         });
-        let o = Observation { voxels: vec![0.25; CHANNELS * n * n * n], proprio: [1.0, 0.04, 0.04, 1.0], lang };
+        let o = Observation {
+            voxels: vec![0.25; CHANNELS * n * n * n],
+            proprio: [1.0, 0.04, 0.04, 1.0],
+            lang,
+            lifted: None,
+        };
         let dev = Device::Cpu;
         let x = ModelInput::stack([&o, &o].into_iter(), &cfg, &dev).unwrap();
         assert_eq!(x.voxels.dims(), &[2, CHANNELS, n, n, n]);
@@ -321,20 +370,22 @@ mod tests {
         let map: Vec<half::f16> = [0.0f32, 1.0, 2.0, 3.0, 0.0, 10.0, 20.0, 30.0].map(half::f16::from_f32).to_vec();
         let fm = FrontMap { data: &map, dims: (2, 2, 2), width: 4, height: 4 };
         let mut points = vec![[f32::NAN; 3]; 16];
-        let voxel = |x: usize, y: usize, z: usize| [x as f32 * 0.25 + 0.1, y as f32 * 0.25 + 0.1, z as f32 * 0.25 + 0.1];
+        let voxel =
+            |x: usize, y: usize, z: usize| [x as f32 * 0.25 + 0.1, y as f32 * 0.25 + 0.1, z as f32 * 0.25 + 0.1];
         points[0] = voxel(0, 0, 0); // pixel (0, 0): cell 0
         points[1] = voxel(1, 0, 0); // pixel (1, 0): x = 0.25 of the way -> 0.25
         points[15] = voxel(1, 0, 0); // pixel (3, 3): cell 3 -> the voxel's mean is (0.25 + 3) / 2
         points[5] = [2.0, 0.5, 0.5]; // outside the bounds
         let out = lift(&spec, &points, fm).unwrap();
-        let nn = spec.len();
-        assert_eq!(out.len(), 2 * nn);
-        let v0 = 0;
         let v1 = spec.voxel_of(voxel(1, 0, 0)).unwrap();
         assert_eq!(v1, 16);
-        assert_eq!((out[v0], out[nn + v0]), (0.0, 0.0));
-        assert!((out[v1] - 1.625).abs() < 1e-6 && (out[nn + v1] - 16.25).abs() < 1e-5, "{} {}", out[v1], out[nn + v1]);
-        assert_eq!(out.iter().filter(|x| **x != 0.0).count(), 2, "only voxel 16 is non-zero");
+        assert_eq!(out.voxels, vec![0, 16], "the occupied voxels, in the order first seen");
+        assert_eq!(&out.feats[..2], &[0.0, 0.0]);
+        assert!((out.feats[2] - 1.625).abs() < 1e-6 && (out.feats[3] - 16.25).abs() < 1e-5, "{:?}", out.feats);
+        // patch order: voxel (1, 0, 0) of a 4^3 grid in patches of 2 is token 0's fifth voxel
+        assert_eq!(patch_row(16, 4, 2), 4);
+        assert_eq!(patch_row(1, 4, 2), 1);
+        assert_eq!(patch_row(2, 4, 2), 8, "z = 2 is token (0, 0, 1)");
         // the sizes must agree
         assert!(lift(&spec, &points[..15], fm).is_err());
 
@@ -355,8 +406,17 @@ mod tests {
         let big: Vec<half::f16> = (0..c * 4).map(|i| half::f16::from_f32(i as f32)).collect();
         let fm = FrontMap { data: &big, dims: (c, 2, 2), width: 4, height: 4 };
         let o = obs.observe_with(&points, &rgb, Some(fm), 1.0, 0, lang).unwrap();
-        assert_eq!(o.voxels.len(), input_channels(&cfg) * n3);
-        let x = ModelInput::stack(std::iter::once(&o), &cfg, &Device::Cpu).unwrap();
-        assert_eq!(x.voxels.dims(), &[1, CHANNELS + c, cfg.grid, cfg.grid, cfg.grid]);
+        assert_eq!(o.voxels.len(), CHANNELS * n3);
+        let l = o.lifted.as_ref().unwrap();
+        assert_eq!(l.feats.len(), l.voxels.len() * c);
+        let x = ModelInput::stack([&o, &o].into_iter(), &cfg, &Device::Cpu).unwrap();
+        let lb = x.lifted.as_ref().unwrap();
+        assert_eq!(lb.feats.dims(), &[2 * l.voxels.len(), c]);
+        let rows: Vec<u32> = lb.rows.to_vec1().unwrap();
+        // the second sample's rows follow the first's n^3
+        assert!(rows[..l.voxels.len()].iter().all(|&r| (r as usize) < n3));
+        assert!(rows[l.voxels.len()..].iter().all(|&r| (r as usize) >= n3));
+        let without = Observation { lifted: None, ..o.clone() };
+        assert!(ModelInput::stack(std::iter::once(&without), &cfg, &Device::Cpu).is_err());
     }
 }

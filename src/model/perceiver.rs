@@ -153,8 +153,14 @@ impl Embedding {
         })
     }
 
-    /// `lifted`: the teacher's `[b, 112, n, n, n]` with `teacher_voxels`.
-    fn forward(&self, voxels: &Tensor, lifted: Option<&Tensor>, proprio: &Tensor, lang: &Tensor) -> Result<Embedded> {
+    /// `lifted`: the teacher's features of the occupied voxels, with `teacher_voxels`.
+    fn forward(
+        &self,
+        voxels: &Tensor,
+        lifted: Option<&super::input::LiftedBatch>,
+        proprio: &Tensor,
+        lang: &Tensor,
+    ) -> Result<Embedded> {
         let c = &self.cfg;
         let (p, f) = (c.patch, CHANNELS);
         let b = voxels.dim(0)?;
@@ -163,7 +169,7 @@ impl Embedding {
         let mut patches = patchify(voxels, p)?.reshape((b, t, p * p * p * f))?;
         if let (Some(lift), Some(m)) = (&self.lift, lifted) {
             let k = c.teacher_voxels;
-            let h = lift_features(lift, &patches.reshape((b * t * p * p * p, f))?, m, p)?.reshape((b, t, p * p * p, k))?;
+            let h = lift_features(lift, m, b * t * p * p * p)?.reshape((b, t, p * p * p, k))?;
             patches =
                 Tensor::cat(&[&patches.reshape((b, t, p * p * p, f))?, &h], 3)?.reshape((b, t, p * p * p * (f + k)))?;
         }
@@ -181,30 +187,26 @@ impl Embedding {
     }
 }
 
-/// `teacher_voxels`: each voxel's lifted teacher features (`lifted`, `[b, c, n, n, n]`) through the
-/// learnt map and a leaky ReLU, `[rows, k]` in patch order (`own`: the voxels' own channels,
-/// `[rows, 10]`, in the same order). Only occupied voxels (occupancy, channel 9, above zero) are
-/// read: `lift` writes features nowhere else, so an empty voxel's are zero and its output is
-/// `lrelu(bias)`, the dense map's value, without the matmul over the empty ones (most of the grid).
-fn lift_features(lift: &Linear, own: &Tensor, lifted: &Tensor, p: usize) -> Result<Tensor> {
-    let rows = own.dim(0)?;
-    let dev = own.device();
-    let occupied: Vec<f32> = own.narrow(1, CHANNELS - 1, 1)?.flatten_all()?.to_dtype(candle_core::DType::F32)?.to_vec1()?;
-    let idx: Vec<u32> = (0..rows as u32).filter(|&r| occupied[r as usize] > 0.0).collect();
-    let empty: Vec<f32> = occupied.iter().map(|&o| if o > 0.0 { 0.0 } else { 1.0 }).collect();
-    let m = patchify(lifted, p)?.reshape((rows, lifted.dim(1)?))?;
+/// `teacher_voxels`: each of `rows` voxels' lifted teacher features through the learnt map and a
+/// leaky ReLU, `[rows, k]` in patch order. `lifted` holds the occupied voxels' features; every
+/// other voxel's are zero, so its output is `lrelu(bias)`, the dense map's value, without the
+/// matmul over the empty voxels (most of the grid).
+fn lift_features(lift: &Linear, lifted: &super::input::LiftedBatch, rows: usize) -> Result<Tensor> {
     let bias = lift.bias().ok_or_else(|| candle_core::Error::Msg("lift: a map without a bias".into()))?;
     let k = bias.dim(0)?;
-    let empty = Tensor::from_vec(empty, (rows, 1), dev)?.to_dtype(bias.dtype())?;
+    let at: Vec<u32> = lifted.rows.to_vec1()?;
+    let mut empty = vec![1f32; rows];
+    for &r in &at {
+        *empty.get_mut(r as usize).ok_or_else(|| candle_core::Error::Msg(format!("lift: row {r} of {rows}")))? = 0.0;
+    }
+    let empty = Tensor::from_vec(empty, (rows, 1), lifted.rows.device())?.to_dtype(bias.dtype())?;
     // empty rows: lrelu(bias); occupied rows: 0 * lrelu(bias) + their own value, exactly
     let base = empty.broadcast_mul(&lrelu(bias)?.reshape((1, k))?)?;
-    if idx.is_empty() {
+    if at.is_empty() {
         return Ok(base);
     }
-    let n = idx.len();
-    let idx = Tensor::from_vec(idx, n, dev)?;
-    let h = lrelu(&lift.forward(&m.index_select(&idx, 0)?)?)?;
-    base.index_add(&idx, &h, 0)
+    let h = lrelu(&lift.forward(&lifted.feats.to_dtype(bias.dtype())?)?)?;
+    base.index_add(&lifted.rows, &h, 0)
 }
 
 /// The translation head's result and what the pooled head reads of it.
@@ -463,10 +465,7 @@ impl PerceiverIO {
         self.forward_at(voxels, proprio, lang, codes, None)
     }
 
-    /// [`Self::forward`] with the voxel (`[b]`, flat C-order index into the grid, as
-    /// [`QTargets::voxel`]) whose token the pooled heads read under `local_head`: training passes
-    /// the demonstrated target, as RVT does; `None` takes the translation argmax. Without
-    /// `local_head`, `at` is ignored.
+    /// [`Self::forward_with`] without lifted features (a model without `teacher_voxels`).
     pub fn forward_at(
         &self,
         voxels: &Tensor,
@@ -475,21 +474,39 @@ impl PerceiverIO {
         codes: Option<&Codes>,
         at: Option<&Tensor>,
     ) -> Result<QOutput> {
+        self.forward_with(voxels, None, proprio, lang, codes, at)
+    }
+
+    /// [`Self::forward`] with the voxel (`[b]`, flat C-order index into the grid, as
+    /// [`QTargets::voxel`]) whose token the pooled heads read under `local_head`: training passes
+    /// the demonstrated target, as RVT does; `None` takes the translation argmax. Without
+    /// `local_head`, `at` is ignored.
+    /// With `teacher_voxels`, `lifted` holds the teacher's features of the batch's occupied
+    /// voxels (`model::input::ModelInput::stack`).
+    pub fn forward_with(
+        &self,
+        voxels: &Tensor,
+        lifted: Option<&super::input::LiftedBatch>,
+        proprio: &Tensor,
+        lang: &Tensor,
+        codes: Option<&Codes>,
+        at: Option<&Tensor>,
+    ) -> Result<QOutput> {
         let c = &self.cfg;
         let (b, ch, nx, ny, nz) = voxels.dims5()?;
         let n = c.grid;
-        let want = super::input::input_channels(c);
-        if ch != want || nx != n || ny != n || nz != n {
-            candle_core::bail!("voxels: got [{b}, {ch}, {nx}, {ny}, {nz}], want [b, {want}, {n}, {n}, {n}]");
+        if ch != CHANNELS || nx != n || ny != n || nz != n {
+            candle_core::bail!("voxels: got [{b}, {ch}, {nx}, {ny}, {nz}], want [b, {CHANNELS}, {n}, {n}, {n}]");
         }
-        // with `teacher_voxels` the lifted teacher features follow the grid's channels
-        let (voxels, lifted) = if ch > CHANNELS {
-            (&voxels.narrow(1, 0, CHANNELS)?.contiguous()?, Some(voxels.narrow(1, CHANNELS, ch - CHANNELS)?.contiguous()?))
-        } else {
-            (voxels, None)
-        };
+        if (c.teacher_voxels > 0) != lifted.is_some() {
+            candle_core::bail!(
+                "teacher_voxels = {}: lifted features {}",
+                c.teacher_voxels,
+                if lifted.is_some() { "given to a model without them" } else { "missing" }
+            );
+        }
         // inputs -> tokens -> latents (cross-attention, self-attention) -> decoded tokens -> heads
-        let emb = self.embedding.forward(voxels, lifted.as_ref(), proprio, lang)?;
+        let emb = self.embedding.forward(voxels, lifted, proprio, lang)?;
         let (x, codes) = self.initial_latents(b, codes)?;
         let mut x = self.cross.forward(&x, Some(&emb.seq), codes)?;
         let mut latents = vec![x.clone()];

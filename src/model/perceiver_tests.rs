@@ -151,9 +151,10 @@ fn voxel_conv_gradients_are_right_and_reach_the_neighbours_only() {
     assert!(moved >= 20, "{moved} of the 27 neighbours moved");
 }
 
-/// `teacher_voxels`: the lifted channels after the grid's 10 enter through the learnt map, whose
-/// gradients (with the patch layer's and the skip's, which read its features) are right (f64),
-/// and (patch embedding zeroed) a voxel's lifted features move its own logit and no other's.
+/// `teacher_voxels`: the lifted features of the occupied voxels enter through the learnt map, whose
+/// gradients (with the patch layer's and the skip's, which read its features) are right (f64);
+/// the sparse map equals the dense one over a grid that is zero where nothing was lifted; and
+/// (patch embedding zeroed) a voxel's lifted features move its own logit and no other's.
 #[test]
 fn teacher_voxels_gradients_are_right_and_local() {
     let dev = Device::Cpu;
@@ -161,46 +162,47 @@ fn teacher_voxels_gradients_are_right_and_local() {
     let map = VarMap::new();
     let m = PerceiverIO::new(&cfg, ModelKind::Plain, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
     let (v, p, l, t) = batch(&cfg, 2, &dev);
-    let n = cfg.grid;
-    let c = crate::teacher::cache::CHANNELS;
-    let lifted = crate::util::randn("perceiver_tests.rs:lift", 0.0, 1.0, (2, c, n, n, n), DType::F32, &dev).unwrap();
-    let v = Tensor::cat(&[&v, &lifted], 1).unwrap();
-    assert_eq!(v.dim(1).unwrap(), crate::model::input::input_channels(&cfg));
     let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
-    // a grid without the lifted channels is refused, naming the channels it wants
-    let err = m.forward(&v.narrow(1, 0, CHANNELS).unwrap(), &p, &l, None).unwrap_err().to_string();
-    assert!(err.contains(&format!("want [b, {}", CHANNELS + c)), "{err}");
-    let loss_of = |m: &PerceiverIO| q_loss(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap().trans;
+    let (n, c) = (cfg.grid, crate::teacher::cache::CHANNELS);
+    let total = 2 * n * n * n;
+    // sample 0's voxel (2, 3, 1) and every fifth row of the batch carry features
+    let idx = (2 * n + 3) * n + 1;
+    let own = crate::model::input::patch_row(idx, n, cfg.patch) as u32;
+    let mut rows: Vec<u32> = (0..total as u32).step_by(5).filter(|&r| r != own).collect();
+    rows.push(own);
+    let feats = crate::util::randn("perceiver_tests.rs:lift", 0.0, 1.0, (rows.len(), c), DType::F32, &dev).unwrap();
+    let lifted = |feats: Tensor| crate::model::input::LiftedBatch {
+        rows: Tensor::new(rows.as_slice(), &dev).unwrap(),
+        feats: feats.to_dtype(DType::F64).unwrap(),
+    };
+    let lb = lifted(feats.clone());
+    // a batch without them is refused, naming the key
+    let err = m.forward(&v, &p, &l, None).unwrap_err().to_string();
+    assert!(err.contains("teacher_voxels"), "{err}");
+    let run = |lb: &crate::model::input::LiftedBatch| m.forward_with(&v, Some(lb), &p, &l, None, None).unwrap();
+    let loss_of = || q_loss(&run(&lb), &t).unwrap().trans;
     let keep = |name: &str| name.starts_with("lift.") || name == "patch.weight" || name == "skip.voxel.weight";
-    let checked = check_grads(&map, &|| loss_of(&m), &keep, 6, false);
+    let checked = check_grads(&map, &loss_of, &keep, 6, false);
     assert!(checked >= 20, "{checked} entries checked");
-    // the sparse map over the occupied voxels equals the dense one where, as `lift` writes them,
-    // the empty voxels' features are zero
-    let occ = v.narrow(1, CHANNELS - 1, 1).unwrap().gt(0.0).unwrap().to_dtype(DType::F64).unwrap();
-    let zeroed = v.narrow(1, CHANNELS, c).unwrap().broadcast_mul(&occ).unwrap();
+    // sparse against dense
     let lift = m.embedding.lift.as_ref().unwrap();
-    let own = patchify(&v.narrow(1, 0, CHANNELS).unwrap(), cfg.patch).unwrap().reshape(((), CHANNELS)).unwrap();
-    let sparse: Vec<Vec<f64>> = lift_features(lift, &own, &zeroed, cfg.patch).unwrap().to_vec2().unwrap();
-    let rows = patchify(&zeroed, cfg.patch).unwrap().reshape(((), c)).unwrap();
-    let dense: Vec<Vec<f64>> = lrelu(&lift.forward(&rows).unwrap()).unwrap().to_vec2().unwrap();
+    let sparse: Vec<Vec<f64>> = lift_features(lift, &lb, total).unwrap().to_vec2().unwrap();
+    let dense = Tensor::zeros((total, c), DType::F64, &dev).unwrap().index_add(&lb.rows, &lb.feats, 0).unwrap();
+    let dense: Vec<Vec<f64>> = lrelu(&lift.forward(&dense).unwrap()).unwrap().to_vec2().unwrap();
     assert_eq!(sparse, dense);
+    // locality
     let patch = map.data().lock().unwrap().get("patch.weight").unwrap().clone();
     patch.set(&patch.as_tensor().zeros_like().unwrap()).unwrap();
-    let idx = (2 * n + 3) * n + 1;
     let logits =
-        |v: &Tensor| -> Vec<f64> { m.forward(v, &p, &l, None).unwrap().translation.get(0).unwrap().to_vec1().unwrap() };
-    let mut flat: Vec<f64> = v.flatten_all().unwrap().to_vec1().unwrap();
-    // an occupied voxel (channel 9): only those are read
-    flat[(CHANNELS - 1) * n * n * n + idx] = 1.0;
-    let v = Tensor::from_vec(flat.clone(), v.shape(), &dev).unwrap();
-    let before = logits(&v);
-    for ch in CHANNELS..CHANNELS + c {
-        flat[ch * n * n * n + idx] += 3.0;
-    }
-    let after = logits(&Tensor::from_vec(flat, v.shape(), &dev).unwrap());
-    let own = (after[idx] - before[idx]).abs();
+        |lb: &crate::model::input::LiftedBatch| -> Vec<f64> { run(lb).translation.get(0).unwrap().to_vec1().unwrap() };
+    let before = logits(&lb);
+    let last = rows.len() - 1;
+    let moved = (feats.narrow(0, last, 1).unwrap() + 3.0).unwrap();
+    let changed = Tensor::cat(&[&feats.narrow(0, 0, last).unwrap(), &moved], 0).unwrap();
+    let after = logits(&lifted(changed));
+    let own_d = (after[idx] - before[idx]).abs();
     let others = (0..before.len()).filter(|&j| j != idx).map(|j| (after[j] - before[j]).abs()).fold(0.0, f64::max);
-    assert!(own > 1e-6 && others == 0.0, "own logit moved {own}, another {others}");
+    assert!(own_d > 1e-6 && others == 0.0, "own logit moved {own_d}, another {others}");
 }
 
 /// `local_window`: the window holds the convolution's features of the voxels around the

@@ -110,7 +110,7 @@ impl Policy {
     /// the voxel whose token the `local_head` heads read (training passes the target; `None`
     /// takes the translation argmax).
     pub fn forward(&self, x: &ModelInput, codes: Option<&Codes>, at: Option<&Tensor>) -> candle_core::Result<QOutput> {
-        self.model.forward_at(&x.voxels, &x.proprio, &x.lang, codes, at)
+        self.model.forward_with(&x.voxels, x.lifted.as_ref(), &x.proprio, &x.lang, codes, at)
     }
 
     /// The greedy action for one observation, routed to SEP's `slot` (ignored without SEP).

@@ -461,6 +461,7 @@ pub fn synthetic_samples(grid: usize, lang_len: usize, b: usize) -> Vec<Sample> 
                     sentence: vec![0.05; 384],
                     n_tokens: lang_len,
                 }),
+                lifted: None,
             },
             target: crate::voxel::DiscreteAction {
                 voxel: [i * 3 % grid, 5, 7],
