@@ -172,7 +172,14 @@ impl ModelConfig {
     /// "Benchmarks"): PerAct's network without the per-voxel skip, its convolution and the local
     /// heads.
     pub fn peer(&self) -> ModelConfig {
-        ModelConfig { voxel_skip: 0, voxel_conv: 0, local_head: false, local_window: 0, teacher_voxels: 0, ..self.clone() }
+        ModelConfig {
+            voxel_skip: 0,
+            voxel_conv: 0,
+            local_head: false,
+            local_window: 0,
+            teacher_voxels: 0,
+            ..self.clone()
+        }
     }
 
     /// Cells a side of the translation output: the grid actions are named on (the voxel grid).

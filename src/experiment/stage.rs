@@ -69,7 +69,14 @@ fn episode_feature(policy: &Policy, ep: &TrainEpisode, enc: &crate::lang::TextEn
     let mut obs = Vec::new();
     for o in &ep.obs {
         let Some(pair) = ep.pairs.iter().find(|p| p.obs_step == o.step) else { continue };
-        obs.push(observer.observe_with(&ep.points(o), &o.rgb, ep.front_map(o), pair.open_amount, pair.t, lang.clone())?);
+        obs.push(observer.observe_with(
+            &ep.points(o),
+            &o.rgb,
+            ep.front_map(o),
+            pair.open_amount,
+            pair.t,
+            lang.clone(),
+        )?);
     }
     let x = crate::model::input::ModelInput::stack(obs.iter(), &policy.cfg, &policy.device)?;
     let out = policy.forward(&x, None, None)?;

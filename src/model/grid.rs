@@ -127,8 +127,7 @@ mod tests {
         // the grid's channels (the fast path) and another count (the channel-by-channel path of
         // the lifted teacher features)
         for (n, p, f) in [(8, 2, CHANNELS), (8, 4, CHANNELS), (12, 3, CHANNELS), (8, 4, 7), (12, 3, 13)] {
-            let vox =
-                Tensor::arange(0f32, (2 * f * n * n * n) as f32, &dev).unwrap().reshape((2, f, n, n, n)).unwrap();
+            let vox = Tensor::arange(0f32, (2 * f * n * n * n) as f32, &dev).unwrap().reshape((2, f, n, n, n)).unwrap();
             let fast = patchify(&vox, p).unwrap();
             let var = candle_core::Var::from_tensor(&vox).unwrap();
             let slow = patchify(var.as_tensor(), p).unwrap();
