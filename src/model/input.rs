@@ -177,7 +177,7 @@ impl Observer {
     }
 
     /// [`Observer::observe`] with the front camera's teacher map, which a model with
-    /// `teacher_voxels` needs (lifted into the grid after its 10 channels) and others ignore.
+    /// `teacher_voxels` needs (its features lifted into the occupied voxels, [`lift`]) and others ignore.
     pub fn observe_with(
         &mut self,
         points: &[[f32; 3]],
