@@ -126,7 +126,7 @@ mod tests {
     use candle_core::{DType, Device};
 
     fn adapter(map: &VarMap) -> CLora {
-        let vb = VarBuilder::from_varmap(map, DType::F64, &Device::Cpu);
+        let vb = crate::model::init::seeded_builder(map, 0, DType::F64, &Device::Cpu);
         CLora::new(3, 2, 2, vb.pp("clora.blk.to_q")).unwrap()
     }
 

@@ -238,7 +238,7 @@ mod tests {
     fn grad_check(build: &dyn Fn(VarBuilder) -> Result<Box<dyn Fn(&Tensor) -> Result<Tensor>>>, input_shape: &[usize]) {
         let dev = Device::Cpu;
         let map = VarMap::new();
-        let vb = VarBuilder::from_varmap(&map, DType::F64, &dev);
+        let vb = crate::model::init::seeded_builder(&map, 0, DType::F64, &dev);
         let f = build(vb).unwrap();
         // move every variable off its initial value (LoRA's B starts at zero, LayerNorm at 1 and 0),
         // so that no gradient is checked only where it is trivially zero

@@ -148,7 +148,7 @@ mod tests {
     fn nerf_head_gradients_are_right() {
         let dev = Device::Cpu;
         let map = candle_nn::VarMap::new();
-        let vb = VarBuilder::from_varmap(&map, DType::F64, &dev);
+        let vb = crate::model::init::seeded_builder(&map, 0, DType::F64, &dev);
         let cfg = NerfConfig { width: 6, blocks: 2, combine: 1, freqs: 2, freq_factor: 1.5, semantic: 2, samples: 4 };
         let head = NerfHead::new(cfg, 4, vb).unwrap();
         let r = |l: &str, s: (usize, usize)| crate::util::randn(l, 0.0, 0.7, s, DType::F64, &dev).unwrap();

@@ -88,7 +88,8 @@ fn voxel_skip_gradients_are_right_and_local() {
     let cfg = ModelConfig::tiny();
     assert!(cfg.voxel_skip > 0);
     let map = VarMap::new();
-    let m = PerceiverIO::new(&cfg, ModelKind::Plain, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+    let m = PerceiverIO::new(&cfg, ModelKind::Plain, crate::model::init::seeded_builder(&map, 0, DType::F64, &dev))
+        .unwrap();
     let (v, p, l, t) = batch(&cfg, 2, &dev);
     let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
     let loss_of = |m: &PerceiverIO| q_loss(&m.forward(&v, &p, &l, None).unwrap(), &t).unwrap().trans;
@@ -122,7 +123,8 @@ fn voxel_conv_gradients_are_right_and_reach_the_neighbours_only() {
     let dev = Device::Cpu;
     let cfg = ModelConfig { voxel_conv: 4, ..ModelConfig::tiny() };
     let map = VarMap::new();
-    let m = PerceiverIO::new(&cfg, ModelKind::Plain, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+    let m = PerceiverIO::new(&cfg, ModelKind::Plain, crate::model::init::seeded_builder(&map, 0, DType::F64, &dev))
+        .unwrap();
     assert!(map.data().lock().unwrap().contains_key("skip.conv.weight"));
     let (v, p, l, t) = batch(&cfg, 2, &dev);
     let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
@@ -160,7 +162,8 @@ fn teacher_voxels_gradients_are_right_and_local() {
     let dev = Device::Cpu;
     let cfg = ModelConfig { teacher_voxels: 3, ..ModelConfig::tiny() };
     let map = VarMap::new();
-    let m = PerceiverIO::new(&cfg, ModelKind::Plain, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+    let m = PerceiverIO::new(&cfg, ModelKind::Plain, crate::model::init::seeded_builder(&map, 0, DType::F64, &dev))
+        .unwrap();
     let (v, p, l, t) = batch(&cfg, 2, &dev);
     let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
     let (n, c) = (cfg.grid, crate::teacher::cache::CHANNELS);
@@ -250,7 +253,8 @@ fn local_window_reads_the_features_around_the_target() {
     }
     let cfg = ModelConfig { voxel_conv: 4, local_head: true, local_window: 3, ..ModelConfig::tiny() };
     let map = VarMap::new();
-    let model = PerceiverIO::new(&cfg, ModelKind::Plain, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+    let model = PerceiverIO::new(&cfg, ModelKind::Plain, crate::model::init::seeded_builder(&map, 0, DType::F64, &dev))
+        .unwrap();
     let (v, pr, l, t) = batch(&cfg, 2, &dev);
     let (v, pr, l) =
         (v.to_dtype(DType::F64).unwrap(), pr.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
@@ -272,7 +276,8 @@ fn local_head_reads_the_target_token_and_its_gradients_are_right() {
     let dev = Device::Cpu;
     let cfg = ModelConfig { local_head: true, ..ModelConfig::tiny() };
     let map = VarMap::new();
-    let m = PerceiverIO::new(&cfg, ModelKind::Plain, VarBuilder::from_varmap(&map, DType::F64, &dev)).unwrap();
+    let m = PerceiverIO::new(&cfg, ModelKind::Plain, crate::model::init::seeded_builder(&map, 0, DType::F64, &dev))
+        .unwrap();
     let (v, p, l, t) = batch(&cfg, 2, &dev);
     let (v, p, l) = (v.to_dtype(DType::F64).unwrap(), p.to_dtype(DType::F64).unwrap(), l.to_dtype(DType::F64).unwrap());
     let n = cfg.grid;
