@@ -103,9 +103,6 @@ pub fn lift(spec: &GridSpec, points: &[[f32; 3]], map: FrontMap) -> Result<Lifte
     let mut voxels: Vec<usize> = Vec::new();
     let mut sums: Vec<f32> = Vec::new();
     let mut counts: Vec<f32> = Vec::new();
-    let at = |p: usize, cells: usize, px: usize| {
-        (((p as f32 + 0.5) * cells as f32 / px as f32) - 0.5).clamp(0.0, (cells - 1) as f32)
-    };
     for (i, p) in points.iter().enumerate() {
         let Some(v) = spec.voxel_of(*p) else { continue };
         if slot[v] == u32::MAX {
@@ -116,10 +113,8 @@ pub fn lift(spec: &GridSpec, points: &[[f32; 3]], map: FrontMap) -> Result<Lifte
         }
         let k = slot[v] as usize;
         counts[k] += 1.0;
-        let (y, x) = (at(i / map.width, h, map.height), at(i % map.width, w, map.width));
-        let (y0, x0) = (y.floor() as usize, x.floor() as usize);
-        let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
-        let (fy, fx) = (y - y0 as f32, x - x0 as f32);
+        let (y0, y1, fy) = crate::teacher::cell_span(i / map.width, h, map.height);
+        let (x0, x1, fx) = crate::teacher::cell_span(i % map.width, w, map.width);
         let taps = [
             (y0 * w + x0, (1.0 - fx) * (1.0 - fy)),
             (y0 * w + x1, fx * (1.0 - fy)),

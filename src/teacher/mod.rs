@@ -52,6 +52,15 @@ pub fn view_features(net: &efficientnet::Lite0, rgb: &[u8], s: usize, block: usi
     Ok(m.squeeze(0)?)
 }
 
+/// Along one axis of a map of `cells` cells over `px` pixels: the two cells whose centres are
+/// either side of pixel `p`'s centre and the fraction of the way from the first to the second
+/// (clamped to the border cells), the bilinear read of [`feature_at`] and `model::input::lift`.
+pub fn cell_span(p: usize, cells: usize, px: usize) -> (usize, usize, f32) {
+    let at = (((p as f32 + 0.5) * cells as f32 / px as f32) - 0.5).clamp(0.0, (cells - 1) as f32);
+    let i0 = at.floor() as usize;
+    (i0, (i0 + 1).min(cells - 1), at - i0 as f32)
+}
+
 /// A `[c, h, w]` feature map (row-major, `dims`) at the centre of pixel `(u, v)` of the `s x s`
 /// view it was computed from, bilinearly (map cells' values at their centres, clamped at the
 /// border): `[c]`.
@@ -64,11 +73,7 @@ pub fn feature_at<T: Copy + Into<f32>>(
 ) -> Vec<f32> {
     let (c, h, w) = dims;
     debug_assert_eq!(map.len(), c * h * w);
-    let at = |p: usize, n: usize| (((p as f32 + 0.5) * n as f32 / s as f32) - 0.5).clamp(0.0, (n - 1) as f32);
-    let (y, x) = (at(v, h), at(u, w));
-    let (y0, x0) = (y.floor() as usize, x.floor() as usize);
-    let (y1, x1) = ((y0 + 1).min(h - 1), (x0 + 1).min(w - 1));
-    let (fy, fx) = (y - y0 as f32, x - x0 as f32);
+    let ((y0, y1, fy), (x0, x1, fx)) = (cell_span(v, h, s), cell_span(u, w, s));
     let get = |ch: usize, yy: usize, xx: usize| -> f32 { map[(ch * h + yy) * w + xx].into() };
     (0..c)
         .map(|ch| {
