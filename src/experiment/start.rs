@@ -193,7 +193,10 @@ impl<'a> Run<'a> {
         batcher.ssr_rays = strategy.ssr().map_or(0, |s| s.rays);
         // SSR's semantic targets and `teacher_voxels`' lifted features come from the one teacher
         let needs_teacher = strategy.ssr().is_some_and(|s| s.has_teacher()) || cfg.teacher_voxels > 0;
-        let strategy_teacher = needs_teacher.then(|| crate::teacher::cache::LazyTeacher::new(&opts.cache));
+        let strategy_teacher = needs_teacher.then(|| match &policy.lifter {
+            Some(t) => crate::teacher::cache::LazyTeacher::loaded(&opts.cache, t.clone()),
+            None => crate::teacher::cache::LazyTeacher::new(&opts.cache),
+        });
         let mut run = Run {
             setting,
             opts,

@@ -101,6 +101,14 @@ impl LazyTeacher {
         LazyTeacher { cache: cache.to_path_buf(), cell: std::sync::OnceLock::new() }
     }
 
+    /// A teacher already loaded (the policy's, with `teacher_voxels`), so that the caches are built
+    /// by the same network without reading its weights again.
+    pub fn loaded(cache: &Path, teacher: std::sync::Arc<Teacher>) -> LazyTeacher {
+        let cell = std::sync::OnceLock::new();
+        let _ = cell.set(Ok(teacher));
+        LazyTeacher { cache: cache.to_path_buf(), cell }
+    }
+
     pub fn get(&self) -> Result<std::sync::Arc<Teacher>> {
         self.cell
             .get_or_init(|| Teacher::load(&self.cache).map(std::sync::Arc::new).map_err(|e| format!("{e:#}")))
