@@ -226,6 +226,9 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["report", "--runs", "runs/none", "--out", "rep"], "runs/none"),
         (&["report", "--runs", "runs/cut", "--out", "rep"], "runs/cut/results.json"),
         (&["report", "--runs", "runs/ok", "--against", "icarl", "--out", "rep"], "--against \"icarl\""),
+        (&["compare", "--runs", "runs/none", "--with", "runs/ok"], "runs/none"),
+        (&["compare", "--runs", "runs/ok", "--with", "runs/cut"], "runs/cut/results.json"),
+        (&["compare", "--runs", "runs/ok", "runs/ok", "--with", "runs/ok"], "A holds two runs of seed"),
         // sweep
         (&["sweep", "--settings", "tiny.toml", "--seeds", "1,1"], "--seeds"),
         (&["sweep", "--settings", "tiny.toml", "--seeds", "5..2"], "--seeds"),

@@ -237,6 +237,24 @@ fn labelled_results(dir: &Path) -> Result<Results> {
     Ok(r)
 }
 
+#[derive(Args, Debug)]
+pub struct CompareArgs {
+    /// Run directories of side A (each with results.json), e.g. the shipped setting's seeds.
+    #[arg(long, num_args = 1.., required = true)]
+    pub runs: Vec<PathBuf>,
+    /// Run directories of side B, paired with A's by seed and task order, e.g. a lever's seeds.
+    #[arg(long = "with", num_args = 1.., required = true)]
+    pub with: Vec<PathBuf>,
+}
+
+/// `nbagent compare`: prints the episode-paired comparison of two sets of runs (`eval::paired`).
+pub fn compare(a: CompareArgs) -> Result<i32> {
+    let read = |dirs: &[PathBuf]| dirs.iter().map(|d| labelled_results(d)).collect::<Result<Vec<_>>>();
+    let c = crate::eval::paired::compare(&read(&a.runs)?, &read(&a.with)?)?;
+    print!("{}", c.markdown());
+    Ok(0)
+}
+
 pub fn report(a: ReportArgs) -> Result<i32> {
     crate::util::check_dir_flag("--out", &a.out)?;
     let runs: Vec<Results> = a.runs.iter().map(|r| labelled_results(r)).collect::<Result<_>>()?;

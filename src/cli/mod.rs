@@ -65,6 +65,9 @@ pub enum Command {
     Metrics(eval::MetricsArgs),
     /// The comparison table (methods x settings) and per-skill table over runs.
     Report(eval::ReportArgs),
+    /// Two sets of runs paired by seed, episode by episode on the same test scenes (e.g. a lever's
+    /// setting against the shipped one): All and its interval, and the sign test of the episodes.
+    Compare(eval::CompareArgs),
     /// How SEP's skill bank routes language: instruction similarity within and across skills,
     /// the delta table, and where given instructions (e.g. paraphrases) go.
     Sep(sep::SepArgs),
@@ -107,6 +110,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Eval(a) => eval::run(a),
         Command::Metrics(a) => eval::metrics(a),
         Command::Report(a) => eval::report(a),
+        Command::Compare(a) => eval::compare(a),
         Command::Sep(a) => sep::run(a),
         Command::Teacher(a) => teacher::run(a),
     }

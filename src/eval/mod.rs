@@ -8,6 +8,7 @@
 
 pub mod film;
 pub mod metrics;
+pub mod paired;
 pub mod plots;
 pub mod records;
 pub mod report;
