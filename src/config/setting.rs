@@ -38,6 +38,7 @@ pub const MODELS: &[(&str, &str)] = &[
     ("cpu", include_str!("../../configs/model/cpu.toml")),
     ("paper", include_str!("../../configs/model/paper.toml")),
     ("cpu-lifted", include_str!("../../configs/model/cpu-lifted.toml")),
+    ("cpu-rank16", include_str!("../../configs/model/cpu-rank16.toml")),
 ];
 
 /// Closed-loop evaluation after each stage.
