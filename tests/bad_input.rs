@@ -238,6 +238,7 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["sweep", "--settings", "tiny.toml", "--methods", "er,sgd"], "sgd"),
         (&["sweep", "--settings", "tiny.toml,neg_lambda.toml"], "srd.lambda"),
         (&["sweep", "--settings", "tiny.toml", "--threads", "0"], "--threads 0"),
+        (&["sweep", "--settings", "tiny.toml", "--keep-checkpoints", "some"], "--keep-checkpoints"),
         // sep
         (&["sep", "--suite", "attic"], "--suite \"attic\""),
         (&["sep", "--deltas", "0.8,1.5"], "--deltas"),

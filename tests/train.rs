@@ -281,6 +281,27 @@ fn a_routed_sep_run_resumes_mid_stage_to_the_same_bits() {
     let opt =
         |r: &str| std::fs::read(dir.join(r).join("checkpoints/stage1-iter0000005/optimizer.safetensors")).unwrap();
     assert_eq!(opt("straight"), opt("killed"));
+    // the same kill and resume keeping only the stage ends: after the kill, stage 0's end and stage
+    // 1's newest checkpoint; at the end, the two stage ends, with the same bits
+    let lean = ["--no-eval", "--keep-checkpoints", "stage-ends"];
+    let o = train(dir, &s, "lean", &[&lean[..], &["--stop-after", "6"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let names = |r: &str| {
+        let mut v: Vec<String> = std::fs::read_dir(dir.join(r).join("checkpoints"))
+            .unwrap()
+            .flatten()
+            .map(|e| e.file_name().to_string_lossy().into_owned())
+            .collect();
+        v.sort();
+        v
+    };
+    assert_eq!(names("lean"), ["LATEST", "stage0-iter0000003", "stage1-iter0000002"]);
+    assert!(names("straight").len() > 3, "{:?}", names("straight"));
+    let o = train(dir, &s, "lean", &[&lean[..], &["--resume"]].concat());
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert_eq!(names("lean"), ["LATEST", "stage0-iter0000003", "stage1-iter0000005"]);
+    assert_eq!(w("straight"), w("lean"));
+    assert_eq!(opt("straight"), opt("lean"));
 }
 
 const CLORA_SETTING: &str = r#"

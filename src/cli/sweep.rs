@@ -60,6 +60,12 @@ pub struct SweepArgs {
     /// once its own first iterations have given the same bits (docs/experiments.md).
     #[arg(long)]
     pub no_share_first_stage: bool,
+    /// Which checkpoints to keep: `all` (every `checkpoint_every` iterations and each stage's end)
+    /// or `stage-ends` (each finished stage's final checkpoint and the newest of the stage in
+    /// progress: what --resume, `eval --run` and a shared first stage read; a kitchen-5-1 NBAgent
+    /// run then holds 6 checkpoints instead of 33).
+    #[arg(long, default_value = "all", value_parser = ["all", "stage-ends"])]
+    pub keep_checkpoints: String,
     /// Stop each run after this many iterations in this process, as if killed (tests of resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
@@ -337,6 +343,7 @@ pub fn run(a: SweepArgs) -> Result<i32> {
                 evaluate: true,
                 ranks: crate::train::dist::Ranks::single(),
                 first_stage_from: donor,
+                keep: super::train::keep_checkpoints(&a.keep_checkpoints),
             };
             Ok(train(&p.setting, &opts)?.finished)
         };
@@ -405,6 +412,7 @@ mod tests {
             results: None,
             dry_run: true,
             no_share_first_stage: false,
+            keep_checkpoints: "all".into(),
             stop_after: None,
         }
     }

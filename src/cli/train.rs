@@ -53,6 +53,12 @@ pub struct TrainArgs {
     /// skill whose training episodes are not all in --data).
     #[arg(long)]
     pub no_record: bool,
+    /// Which checkpoints to keep: `all` (every `checkpoint_every` iterations and each stage's end)
+    /// or `stage-ends` (each finished stage's final checkpoint and the newest of the stage in
+    /// progress: what --resume, `eval --run` and a shared first stage read; a kitchen-5-1 NBAgent
+    /// run then holds 6 checkpoints instead of 33).
+    #[arg(long, default_value = "all", value_parser = ["all", "stage-ends"])]
+    pub keep_checkpoints: String,
     /// Stop after this many iterations as if killed (to test --resume).
     #[arg(long, hide = true)]
     pub stop_after: Option<u64>,
@@ -179,6 +185,7 @@ pub fn run(a: TrainArgs) -> Result<i32> {
         evaluate: !a.no_eval && gpus.ranks.rank == 0,
         ranks: gpus.ranks.clone(),
         first_stage_from: donor,
+        keep: keep_checkpoints(&a.keep_checkpoints),
     };
     let summary = train(&setting, &opts)?;
     gpus.wait()?;
@@ -236,4 +243,12 @@ pub fn record_missing(setting: &Setting, data: &std::path::Path, threads: usize)
         }
     }
     Ok(())
+}
+
+/// `--keep-checkpoints` (clap has checked the value).
+pub fn keep_checkpoints(v: &str) -> crate::train::checkpoint::Keep {
+    match v {
+        "stage-ends" => crate::train::checkpoint::Keep::StageEnds,
+        _ => crate::train::checkpoint::Keep::All,
+    }
 }

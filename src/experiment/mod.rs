@@ -54,6 +54,8 @@ pub struct RunOptions {
     /// A run to take the first stage from, once this run's own first iterations have given its
     /// bits (`share`); ignored by a run past its first stage's first iterations.
     pub first_stage_from: Option<share::Donor>,
+    /// Which checkpoints the run keeps (`--keep-checkpoints`).
+    pub keep: crate::train::checkpoint::Keep,
 }
 
 /// What a finished (or stopped) run reports.
@@ -113,6 +115,10 @@ fn finish_stage(run: &mut start::Run, m: usize) -> Result<()> {
     run.state.extra = run.extra();
     let dir = checkpoint::stage_dir(&opts.run_dir, m, setting.stages[m].iterations);
     checkpoint::update_state(&dir, &run.state)?;
+    if opts.keep == checkpoint::Keep::StageEnds {
+        // also what a shared first stage left beside the donor's final checkpoint
+        checkpoint::prune_stage(&opts.run_dir, m, setting.stages[m].iterations)?;
+    }
     results::write(
         setting,
         &opts.run_dir,

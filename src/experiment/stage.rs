@@ -241,6 +241,9 @@ fn save_checkpoint(run: &mut Run, opt: &Lamb) -> Result<()> {
     run.state.bank = run.policy.bank.clone();
     run.state.extra = run.extra();
     checkpoint::save(&run.opts.run_dir, &run.policy, opt, &run.state)?;
+    if run.opts.keep == checkpoint::Keep::StageEnds {
+        checkpoint::prune_stage(&run.opts.run_dir, run.state.stage, run.state.iteration)?;
+    }
     Ok(())
 }
 

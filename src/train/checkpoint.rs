@@ -61,6 +61,50 @@ pub fn dir_name(stage: usize, iteration: u64) -> String {
     format!("stage{stage}-iter{iteration:07}")
 }
 
+/// Which checkpoints a run keeps (`--keep-checkpoints`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Keep {
+    /// Every checkpoint written (every `checkpoint_every` iterations and each stage's end).
+    #[default]
+    All,
+    /// Each finished stage's final checkpoint and the newest one of the stage in progress: what
+    /// `--resume`, `eval --run` and a shared first stage read. An older checkpoint of the stage in
+    /// progress is removed once a newer one is whole and LATEST names it.
+    StageEnds,
+}
+
+/// (stage, iteration) of a checkpoint directory's name, `None` for any other name.
+pub fn parse_dir_name(name: &str) -> Option<(usize, u64)> {
+    let (s, i) = name.strip_prefix("stage")?.split_once("-iter")?;
+    let ok = |x: &str| !x.is_empty() && x.bytes().all(|b| b.is_ascii_digit());
+    if !(ok(s) && ok(i)) {
+        return None;
+    }
+    Some((s.parse().ok()?, i.parse().ok()?))
+}
+
+/// Remove every checkpoint of `stage` but the one at `keep` (moved aside first, so a kill leaves
+/// only a `.trash-` entry that [`clean_stale`] removes). Other stages' checkpoints are not touched.
+/// Returns how many were removed.
+pub fn prune_stage(root: &Path, stage: usize, keep: u64) -> Result<usize> {
+    let ck = root.join("checkpoints");
+    let mut n = 0;
+    let Ok(entries) = std::fs::read_dir(&ck) else { return Ok(0) };
+    let mut doomed: Vec<String> = entries
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .filter(|name| matches!(parse_dir_name(name), Some((s, i)) if s == stage && i != keep))
+        .collect();
+    doomed.sort();
+    for name in doomed {
+        let aside = ck.join(format!(".{name}.trash-{}", std::process::id()));
+        std::fs::rename(ck.join(&name), &aside).with_context(|| format!("cannot move {name} aside"))?;
+        std::fs::remove_dir_all(&aside).with_context(|| format!("cannot remove {}", aside.display()))?;
+        n += 1;
+    }
+    Ok(n)
+}
+
 /// The checkpoint directory of (stage, iteration) in run directory `root`.
 pub fn stage_dir(root: &Path, stage: usize, iteration: u64) -> PathBuf {
     root.join("checkpoints").join(dir_name(stage, iteration))
@@ -245,4 +289,31 @@ pub fn update_state(dir: &Path, state: &State) -> Result<()> {
     }
     crate::util::write_atomic(&dir.join("state.json"), &serde_json::to_vec_pretty(state)?)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn checkpoint_names_parse_and_pruning_keeps_other_stages() {
+        assert_eq!(parse_dir_name(&dir_name(2, 1500)), Some((2, 1500)));
+        for bad in ["LATEST", "stage-iter0000001", "stage1-iter", "stage1-iter00x1", ".stage0-iter0000002.trash-7"] {
+            assert_eq!(parse_dir_name(bad), None, "{bad}");
+        }
+        let tmp = tempfile::tempdir().unwrap();
+        let ck = tmp.path().join("checkpoints");
+        for (s, i) in [(0, 3), (1, 2), (1, 4), (1, 6)] {
+            std::fs::create_dir_all(ck.join(dir_name(s, i))).unwrap();
+            std::fs::write(ck.join(dir_name(s, i)).join("state.json"), "{}").unwrap();
+        }
+        std::fs::write(ck.join("LATEST"), dir_name(1, 6)).unwrap();
+        assert_eq!(prune_stage(tmp.path(), 1, 6).unwrap(), 2);
+        let mut left: Vec<String> =
+            std::fs::read_dir(&ck).unwrap().flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect();
+        left.sort();
+        assert_eq!(left, ["LATEST", "stage0-iter0000003", "stage1-iter0000006"]);
+        assert_eq!(prune_stage(tmp.path(), 1, 6).unwrap(), 0);
+        assert_eq!(prune_stage(&tmp.path().join("nothing"), 0, 1).unwrap(), 0);
+    }
 }
