@@ -182,11 +182,13 @@ impl Strategy for NbAgent {
     fn teacher(&self) -> bool {
         true
     }
-    /// SRD needs a previous stage, and the memory the later stages: the first stage is decided by
-    /// SEP's options and SSR's, so NBAgent's SRD and memory variants (`no-srd`, `lambda2-v`,
-    /// `memN`) share it with the shipped run of their seed.
+    /// SRD needs a previous stage, the memory and the slot rule the later stages (in the first
+    /// every slot in use opened in it, so each rule trains the same ones): the first stage is
+    /// decided by SEP's switch and delta and by SSR's options, so NBAgent's SRD, memory and
+    /// slot-rule variants (`no-srd`, `lambda2-v`, `memN`, `routed-and-memory`, `opened`) share it
+    /// with the shipped run of their seed.
     fn first_stage(&self) -> Option<String> {
-        Some(format!("NBAgent sep={} delta={} trains={:?} ssr={:?}", self.sep, self.delta, self.slots, self.ssr))
+        Some(format!("NBAgent sep={} delta={} ssr={:?}", self.sep, self.delta, self.ssr))
     }
     fn ssr(&self) -> Option<super::ssr::SsrOptions> {
         self.ssr.clone()
