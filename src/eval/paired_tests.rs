@@ -3,7 +3,6 @@
 
 use super::*;
 use crate::eval::metrics::Matrix;
-use crate::eval::report::Compute;
 use crate::eval::{EpisodeOutcome, SkillEval};
 
 /// A one-stage run whose last evaluation has the given outcomes per skill; test episode `e` is
@@ -34,23 +33,7 @@ fn run(setting: &str, seed: u64, skills: &[(&str, &[bool])], shift: u64) -> Resu
         stage_of: vec![0; skills.len()],
         rows: vec![evals.iter().map(|e| e.success).collect()],
     };
-    let metrics = matrix.metrics().unwrap();
-    Results {
-        format: "test".into(),
-        setting: setting.into(),
-        method: "joint".into(),
-        seed,
-        order: 1,
-        stages_total: 1,
-        matrix,
-        metrics,
-        evals: vec![evals],
-        compute: Compute::default(),
-        routing_accuracy: None,
-        provenance: Vec::new(),
-        first_stage_from: None,
-        stage_losses: Vec::new(),
-    }
+    Results::of_matrix(setting, "joint", seed, matrix, vec![evals])
 }
 
 /// Against the exact binomial sums (Python's `math.comb`, to 1e-12): 2 P(X <= 20) for n = 53 is
