@@ -33,7 +33,7 @@ fn run(setting: &str, seed: u64, skills: &[(&str, &[bool])], shift: u64) -> Resu
         stage_of: vec![0; skills.len()],
         rows: vec![evals.iter().map(|e| e.success).collect()],
     };
-    Results::of_matrix(setting, "joint", seed, matrix, vec![evals])
+    crate::eval::report::tests::of_matrix(setting, "joint", seed, matrix, vec![evals])
 }
 
 /// Against the exact binomial sums (Python's `math.comb`, to 1e-12): 2 P(X <= 20) for n = 53 is

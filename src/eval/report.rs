@@ -67,34 +67,6 @@ pub struct Results {
 }
 
 impl Results {
-    /// A finished run of `matrix` with nothing else recorded, for tests of what reads results.
-    #[cfg(test)]
-    pub(crate) fn of_matrix(
-        setting: &str,
-        method: &str,
-        seed: u64,
-        matrix: Matrix,
-        evals: Vec<Vec<SkillEval>>,
-    ) -> Results {
-        let metrics = matrix.metrics().unwrap();
-        Results {
-            format: "test".into(),
-            setting: setting.into(),
-            method: method.into(),
-            seed,
-            order: 1,
-            stages_total: matrix.rows.len(),
-            matrix,
-            metrics,
-            evals,
-            compute: Compute::default(),
-            routing_accuracy: None,
-            provenance: Vec::new(),
-            first_stage_from: None,
-            stage_losses: Vec::new(),
-        }
-    }
-
     /// Every stage trained and evaluated.
     pub fn finished(&self) -> bool {
         self.stages_total == 0 || self.matrix.rows.len() >= self.stages_total
@@ -798,4 +770,4 @@ pub fn csv_field(s: &str) -> String {
 
 #[cfg(test)]
 #[path = "report_tests.rs"]
-mod tests;
+pub(crate) mod tests;

@@ -24,9 +24,30 @@ fn stage_losses_are_the_mean_of_each_stages_last_tenth() {
     assert!(StageLoss::of_log("").is_empty());
 }
 
+/// A finished run of `matrix` with nothing else recorded, for tests of what reads results.
+pub(crate) fn of_matrix(setting: &str, method: &str, seed: u64, matrix: Matrix, evals: Vec<Vec<SkillEval>>) -> Results {
+    let metrics = matrix.metrics().unwrap();
+    Results {
+        format: "test".into(),
+        setting: setting.into(),
+        method: method.into(),
+        seed,
+        order: 1,
+        stages_total: matrix.rows.len(),
+        matrix,
+        metrics,
+        evals,
+        compute: Compute::default(),
+        routing_accuracy: None,
+        provenance: Vec::new(),
+        first_stage_from: None,
+        stage_losses: Vec::new(),
+    }
+}
+
 fn run(setting: &str, method: &str, seed: u64, skills: &[&str], stage_of: Vec<usize>, rows: Vec<Vec<f64>>) -> Results {
     let matrix = Matrix { skills: skills.iter().map(|s| s.to_string()).collect(), stage_of, rows };
-    Results::of_matrix(setting, method, seed, matrix, Vec::new())
+    of_matrix(setting, method, seed, matrix, Vec::new())
 }
 
 /// A joint run is a bound row of the continual setting beside it: its success on that

@@ -326,7 +326,15 @@ mod tests {
         old.as_object_mut().unwrap().remove("sep");
         let stored = stored_setting(&old.to_string(), &src).unwrap();
         let sep: nbagent::SepOptions = options_of(&stored, "sep");
-        assert_eq!(sep, nbagent::SepOptions { delta: 0.8, trains: nbagent::SlotRule::Opened, enabled: true });
+        assert_eq!(
+            sep,
+            nbagent::SepOptions {
+                delta: 0.8,
+                trains: nbagent::SlotRule::Opened,
+                enabled: true,
+                lora_first_stage: true
+            }
+        );
         // a stored setting that has the table keeps it
         let kept = stored_setting(&serde_json::to_string(&new).unwrap(), &src).unwrap();
         assert_eq!(kept, new);
@@ -362,6 +370,21 @@ mod tests {
         let s = for_method(&checked(&no_sep).unwrap()).unwrap();
         assert_eq!(s.model(), crate::model::perceiver::ModelKind::Plain);
         assert!(s.trainable("blocks.0.attn.to_q.weight", 3, None));
+        // `[sep] lora_first_stage = false`: a slot's latents train in the first stage, its LoRA
+        // only from the second; the shipped rule trains both from the first
+        let later = base.replace("trains = \"routed\"", "trains = \"routed\"\nlora_first_stage = false");
+        assert_eq!(run_label(&checked(&later).unwrap()), "nbagent/lora-later");
+        let mut bank = crate::model::sep::SkillBank::new(4, 2, 0.8);
+        bank.learn(&[1.0, 0.0], 0);
+        bank.record(0, 0, false);
+        let (lora, lat) = ("sep.lora.self_attn0.to_q.0.b", "sep.latents.0");
+        let later = for_method(&checked(&later).unwrap()).unwrap();
+        assert!(!later.trainable(lora, 0, Some(&bank)) && later.trainable(lat, 0, Some(&bank)));
+        bank.record(0, 1, false);
+        assert!(later.trainable(lora, 1, Some(&bank)));
+        let shipped = for_method(&checked(base).unwrap()).unwrap();
+        assert!(shipped.trainable(lora, 0, Some(&bank)) && shipped.trainable(lat, 0, Some(&bank)));
+        assert_ne!(later.first_stage(), shipped.first_stage());
     }
 
     /// The registry's names are unique, every one builds a strategy of its own name, and each

@@ -51,6 +51,9 @@ pub const METHOD: Method = Method {
         if sep.delta != SepOptions::default().delta {
             v.push(format!("delta{}", sep.delta));
         }
+        if sep.enabled && !sep.lora_first_stage {
+            v.push("lora-later".to_string());
+        }
         if srd.lambda == 0.0 {
             v.push("no-srd".to_string());
         } else if srd.lambda != SrdOptions::default().lambda {
@@ -78,6 +81,7 @@ pub const METHOD: Method = Method {
             delta: sep.delta as f32,
             slots: sep.trains,
             sep: sep.enabled,
+            lora_first_stage: sep.lora_first_stage,
             ssr: ssr.enabled.then_some(ssr),
         })
     },
@@ -109,6 +113,12 @@ pub struct SepOptions {
     /// of runs stored before the key read the same.
     #[serde(skip_serializing_if = "is_true")]
     pub enabled: bool,
+    /// Whether the skill LoRA trains in the first stage too (the paper trains the whole model
+    /// there). `false` (an ablation of ours, issue 26): a slot's LoRA stays at its zero start
+    /// through the first stage, where the trunk itself trains, and learns from the second on.
+    /// Written only when off.
+    #[serde(skip_serializing_if = "is_true")]
+    pub lora_first_stage: bool,
 }
 
 fn is_true(b: &bool) -> bool {
@@ -117,7 +127,7 @@ fn is_true(b: &bool) -> bool {
 
 impl Default for SepOptions {
     fn default() -> Self {
-        SepOptions { delta: 0.8, trains: SlotRule::Routed, enabled: true }
+        SepOptions { delta: 0.8, trains: SlotRule::Routed, enabled: true, lora_first_stage: true }
     }
 }
 
@@ -158,6 +168,8 @@ pub struct NbAgent {
     pub slots: SlotRule,
     /// SEP on (`[sep] enabled`); off, the model is PerAct's and every stage trains all of it.
     pub sep: bool,
+    /// `[sep] lora_first_stage`.
+    pub lora_first_stage: bool,
     /// SSR's options when `[ssr] enabled`.
     pub ssr: Option<super::ssr::SsrOptions>,
 }
@@ -188,7 +200,8 @@ impl Strategy for NbAgent {
     /// slot-rule variants (`no-srd`, `lambda2-v`, `memN`, `routed-and-memory`, `opened`) share it
     /// with the shipped run of their seed.
     fn first_stage(&self) -> Option<String> {
-        Some(format!("NBAgent sep={} delta={} ssr={:?}", self.sep, self.delta, self.ssr))
+        let lora = if self.lora_first_stage { "" } else { " lora-later" };
+        Some(format!("NBAgent sep={} delta={}{lora} ssr={:?}", self.sep, self.delta, self.ssr))
     }
     fn ssr(&self) -> Option<super::ssr::SsrOptions> {
         self.ssr.clone()
@@ -196,6 +209,9 @@ impl Strategy for NbAgent {
     fn trainable(&self, name: &str, stage: usize, bank: Option<&SkillBank>) -> bool {
         if !self.sep {
             return true;
+        }
+        if stage == 0 && !self.lora_first_stage && name.starts_with("sep.lora.") {
+            return false;
         }
         match Group::of(name) {
             Group::Slot(h) => {

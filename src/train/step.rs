@@ -403,7 +403,15 @@ mod tests {
     use crate::train::lamb::LambConfig;
 
     fn nbagent(slots: crate::strategy::nbagent::SlotRule) -> crate::strategy::nbagent::NbAgent {
-        crate::strategy::nbagent::NbAgent { lambda: 0.2, tau: 2.0, delta: 0.8, slots, sep: true, ssr: None }
+        crate::strategy::nbagent::NbAgent {
+            lambda: 0.2,
+            tau: 2.0,
+            delta: 0.8,
+            slots,
+            sep: true,
+            lora_first_stage: true,
+            ssr: None,
+        }
     }
 
     #[test]
