@@ -86,9 +86,18 @@ fn a_killed_run_resumes_to_the_same_bits() {
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     assert!(text(&o).contains("stopped"));
     assert_eq!(std::fs::read_to_string(dir.join("killed/checkpoints/LATEST")).unwrap(), "stage0-iter0000003");
+    let state_of = |ck: &str| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(dir.join("killed/checkpoints").join(ck).join("state.json")).unwrap())
+            .unwrap()
+    };
+    let before_kill = state_of("stage0-iter0000003")["extra"]["stage_seconds"].as_f64().unwrap();
+    assert!(before_kill > 0.0);
     let o = train(dir, &setting, "killed", &["--resume"]);
     assert_eq!(o.status.code(), Some(0), "{}", text(&o));
     assert!(text(&o).contains("resuming"), "{}", text(&o));
+    // the resumed stage's time includes what the killed process had checkpointed
+    let stage = &state_of("stage0-iter0000007")["extra"]["stages"][0];
+    assert!(stage["seconds"].as_f64().unwrap() >= before_kill, "{stage}");
 
     assert_eq!(final_weights(dir, "straight"), final_weights(dir, "killed"), "resumed weights differ");
     let opt =

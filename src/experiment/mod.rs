@@ -135,5 +135,6 @@ fn finish_stage(run: &mut start::Run, m: usize) -> Result<()> {
     run.state.stage += 1;
     run.state.iteration = 0;
     run.state.stage_done = false;
+    run.stage_seconds = 0.0;
     Ok(())
 }

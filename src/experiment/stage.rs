@@ -269,6 +269,8 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
         total_params
     );
     let progress = Progress::new(run, m);
+    // the stage's time before this call (earlier processes, or a pause for the shared-stage check)
+    let seconds_before = run.stage_seconds;
     let log_path = opts.run_dir.join("train_log.jsonl");
     let mut log = std::fs::OpenOptions::new()
         .create(true)
@@ -282,6 +284,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
             || run.pause_at.is_some_and(|p| run.state.iteration >= p)
         {
             progress.bar.abandon();
+            run.stage_seconds = seconds_before + progress.start.elapsed().as_secs_f64();
             return Ok(false);
         }
         let it = run.state.iteration;
@@ -323,6 +326,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
         }
         progress.update(run, m, loss);
         let at_end = run.state.iteration == st.iterations;
+        run.stage_seconds = seconds_before + progress.start.elapsed().as_secs_f64();
         if at_end {
             run.summaries.push(StageSummary {
                 stage: m,
@@ -331,7 +335,7 @@ pub fn train(run: &mut Run, stage: &mut Stage, cache: &BTreeMap<String, SkillDat
                 // at the stage's end: with any slot that opened during it
                 trainable_params: stage.opt.trainable(),
                 total_params,
-                seconds: progress.start.elapsed().as_secs_f64(),
+                seconds: run.stage_seconds,
                 final_loss: loss,
             });
         }

@@ -41,6 +41,9 @@ pub struct Run<'a> {
     pub resumed_opt: Option<PathBuf>,
     /// Iterations trained by this process (for `stop_after`).
     pub done_this_process: u64,
+    /// Seconds the current stage has trained, in this process and the ones before it (up to the
+    /// checkpoint it resumed from): a resumed stage's time is its whole time.
+    pub stage_seconds: f64,
     /// The log's cut-back point, until the deferred start has happened.
     pending_start: Option<(usize, u64)>,
     /// Stop the stage's loop at this iteration (a shared first stage's comparison).
@@ -215,6 +218,7 @@ impl<'a> Run<'a> {
             teacher_net: strategy_teacher,
             resumed_opt: None,
             done_this_process: 0,
+            stage_seconds: 0.0,
             // a new run, or one killed before its first checkpoint: from zero, and so is its log
             pending_start: Some((0, 0)),
             pause_at: None,
@@ -233,6 +237,8 @@ impl<'a> Run<'a> {
         self.evals = serde_json::from_value(get("evals")).unwrap_or_default();
         self.owners = serde_json::from_value(get("owners")).unwrap_or_default();
         self.eval_seconds = get("eval_seconds").as_f64().unwrap_or(0.0);
+        // absent in checkpoints written before it was kept: the stage's earlier time is then lost
+        self.stage_seconds = if self.state.stage_done { 0.0 } else { get("stage_seconds").as_f64().unwrap_or(0.0) };
         self.pending_start = Some((self.state.stage, self.state.iteration));
         if self.state.stage_done {
             self.state.stage += 1;
@@ -271,6 +277,7 @@ impl<'a> Run<'a> {
             "evals": self.evals,
             "owners": self.owners,
             "eval_seconds": self.eval_seconds,
+            "stage_seconds": self.stage_seconds,
         })
     }
 }
