@@ -116,6 +116,19 @@ fn describe(r: &Results) -> String {
     format!("{} / {} seed {} order {}", r.setting, r.method, r.seed, r.order)
 }
 
+/// The evaluations after a finished run's last stage.
+fn last_stage(r: &Results) -> &[super::SkillEval] {
+    r.evals.last().map_or(&[], |e| e.as_slice())
+}
+
+/// One skill's evaluation after a finished run's last stage.
+fn skill_eval<'r>(r: &'r Results, skill: &str) -> Result<&'r super::SkillEval> {
+    last_stage(r)
+        .iter()
+        .find(|s| s.skill == skill)
+        .ok_or_else(|| anyhow::anyhow!("{} has no last-stage evaluation of {skill} (the first pair has)", describe(r)))
+}
+
 /// A side's finished runs, at most one a seed and task order; the unfinished go to `left_out`.
 fn finished<'r>(side: &str, runs: &'r [Results], left_out: &mut Vec<String>) -> Result<Vec<&'r Results>> {
     let mut kept: Vec<&Results> = Vec::new();
@@ -159,9 +172,8 @@ pub fn compare(a: &[Results], b: &[Results]) -> Result<Comparison> {
     if matched.is_empty() {
         bail!("no pair of finished runs with the same seed and task order in --runs and --with");
     }
-    let last = |r: &Results| r.evals.last().expect("finished runs have evaluations").clone();
     let skills: Vec<String> = {
-        let (ea, eb) = (last(matched[0].0), last(matched[0].1));
+        let (ea, eb) = (last_stage(matched[0].0), last_stage(matched[0].1));
         ea.iter().filter(|s| eb.iter().any(|t| t.skill == s.skill)).map(|s| s.skill.clone()).collect()
     };
     if skills.is_empty() {
@@ -175,16 +187,10 @@ pub fn compare(a: &[Results], b: &[Results]) -> Result<Comparison> {
         skills.iter().map(|s| SkillRow { skill: s.clone(), a: 0.0, b: 0.0, counts: Counts::default() }).collect();
     let mut pairs = Vec::new();
     for (ra, rb) in &matched {
-        let (ea, eb) = (last(ra), last(rb));
         let mut counts = Counts::default();
         let (mut sum_a, mut sum_b) = (0.0, 0.0);
         for (k, skill) in skills.iter().enumerate() {
-            let find = |e: &[super::SkillEval], r: &Results| {
-                e.iter().find(|s| &s.skill == skill).cloned().ok_or_else(|| {
-                    anyhow::anyhow!("{} has no last-stage evaluation of {skill} (the first pair has)", describe(r))
-                })
-            };
-            let (sa, sb) = (find(&ea, ra)?, find(&eb, rb)?);
+            let (sa, sb) = (skill_eval(ra, skill)?, skill_eval(rb, skill)?);
             if sa.episodes.len() != sb.episodes.len() || sa.episodes.is_empty() {
                 bail!(
                     "{skill}: {} has {} test episodes and {} has {}: pair runs evaluated on the same episodes",
