@@ -7,6 +7,8 @@
 //! all three rotation bins within 1 bin, and both flags right, and per skill the median distance
 //! from the demonstrated position. A coarse-to-fine policy's final position is read in the
 //! voxels of its workspace action grid, so the columns compare with a one-pass policy's.
+//! The pairs follow the keyframe rule the checkpoint's run trained with (`[train] keyframes` in
+//! the run's `setting.json`, two folders up; PerAct's rule when there is none).
 //!
 //!     cargo run --release --example keyframe_errors -- <checkpoint dir> [kitchen|living_room] [episodes] [first seed]
 use nbagent::config::SimConfig;
@@ -28,6 +30,8 @@ fn main() {
     let sim = SimConfig::default_preset();
     let bins = ActionBins::new(GridSpec::rlbench(p.cfg.action_grid()).unwrap());
     let mut observer = nbagent::model::input::Observer::for_model(&p.cfg).unwrap();
+    let rule = run_rule(Path::new(&dir));
+    println!("keyframes: {rule:?} (the run's `[train] keyframes`)");
     let mut dists_all: Vec<f32> = Vec::new();
     for spec in suite(which) {
         let mut dists: Vec<f32> = Vec::new();
@@ -40,12 +44,13 @@ fn main() {
             if !rec.success {
                 continue;
             }
-            let te = TrainEpisode::from_episode(&rec, Path::new("test")).unwrap();
+            let te = TrainEpisode::from_episode_with(&rec, Path::new("test"), 0, None, None, rule).unwrap();
+            let chain = nbagent::data::keyframes::kept(rule, &rec.states, &rec.keyframes).len();
             let lang = enc.encode(&te.instruction).unwrap();
             let slot = nbagent::eval::slot_for(&p, nbagent::config::setting::Routing::Bank, &lang.sentence, None);
             let mut ep_ok = true;
             // the first chain: the scene before the first action, then keyframe to keyframe
-            for (t, pair) in te.pairs.iter().take(rec.keyframes.len()).enumerate() {
+            for (t, pair) in te.pairs.iter().take(chain).enumerate() {
                 let o = te.obs.iter().find(|o| o.step == pair.obs_step).unwrap();
                 let obs = observer.observe(&te.points(o), &o.rgb, pair.open_amount, pair.t, lang.clone()).unwrap();
                 let acted = p.act(&obs, slot).unwrap();
@@ -107,5 +112,21 @@ fn main() {
     dists_all.sort_by(f32::total_cmp);
     if let Some(m) = dists_all.get(dists_all.len() / 2) {
         println!("all skills: median position error {:.1} cm over {} keyframes", 100.0 * m, dists_all.len());
+    }
+}
+
+/// The keyframe rule of the run that wrote checkpoint `dir` (`<run>/checkpoints/<dir>`): its stored
+/// setting's `train.keyframes`, PerAct's rule when the run has no setting file or the key.
+fn run_rule(dir: &Path) -> nbagent::data::KeyframeRule {
+    let Some(file) = dir.parent().and_then(Path::parent).map(|r| r.join("setting.json")) else {
+        return nbagent::data::KeyframeRule::All;
+    };
+    let Ok(text) = std::fs::read_to_string(&file) else { return nbagent::data::KeyframeRule::All };
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", file.display()));
+    match v.pointer("/train/keyframes") {
+        None => nbagent::data::KeyframeRule::All,
+        Some(k) => {
+            serde_json::from_value(k.clone()).unwrap_or_else(|e| panic!("{}: train.keyframes: {e}", file.display()))
+        }
     }
 }
