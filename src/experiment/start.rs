@@ -166,6 +166,9 @@ impl<'a> Run<'a> {
         let enc = TextEncoder::load(&opts.cache, cfg.lang_len)?;
         let kind = strategy.model();
         let mut policy = Policy::new(&cfg, kind, setting.seed)?;
+        if strategy.shared_latent_init() {
+            policy.share_latent_init(setting.seed)?;
+        }
         if let Some(ssr) = strategy.ssr() {
             policy = policy.with_ssr(ssr.nerf(), setting.seed)?;
         }

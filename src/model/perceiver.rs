@@ -390,7 +390,7 @@ pub struct PerceiverIO {
 }
 
 /// Initialisation of the positions and latents: normal, standard deviation 0.02.
-const INIT: candle_nn::Init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
+pub(crate) const INIT: candle_nn::Init = candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 };
 
 impl PerceiverIO {
     /// The model of `cfg`, with SEP's skill latents and LoRA, or C-LoRA's adapters, as `kind` says.

@@ -50,6 +50,25 @@ impl Policy {
         Ok(Policy { cfg: cfg.clone(), map, model, kind, bank, ssr: None, device: dev.clone(), lifter: None })
     }
 
+    /// Set every SEP slot's latents to the array PerAct's shared latents start from with `seed`
+    /// (`[sep] latent_init = "shared"`): the values `latents` has in a plain model of that seed.
+    /// For a new policy; a checkpoint's weights replace them when a run resumes.
+    pub fn share_latent_init(&self, seed: u64) -> candle_core::Result<()> {
+        if self.kind != ModelKind::Sep {
+            candle_core::bail!("shared skill latents need SEP's model");
+        }
+        let shape = candle_core::Shape::from((self.cfg.latents, self.cfg.latent_dim));
+        let vals = super::init::init_values(super::perceiver::INIT, &shape, seed, "latents");
+        let data = self.map.data().lock().map_err(|_| candle_core::Error::Msg("variable map poisoned".into()))?;
+        for h in 0..self.cfg.bank_slots {
+            let name = format!("sep.latents.{h}");
+            let Some(var) = data.get(&name) else { candle_core::bail!("no variable {name}") };
+            let t = Tensor::from_vec(vals.clone(), shape.clone(), var.device())?.to_dtype(var.dtype())?;
+            var.set(&t)?;
+        }
+        Ok(())
+    }
+
     /// With `teacher_voxels`, the teacher from `cache` (fetched there when missing, hash-checked)
     /// for closed-loop steps; unchanged without.
     pub fn with_lifter(mut self, cache: &Path) -> anyhow::Result<Policy> {
@@ -175,6 +194,39 @@ impl Policy {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `[sep] latent_init = "shared"`: every slot's latents start as the plain model's shared
+    /// latents of the same seed, and nothing else moves; the default keeps one draw per slot.
+    #[test]
+    fn shared_latent_init_gives_every_slot_peracts_latents() {
+        let cfg = ModelConfig::tiny();
+        let get = |p: &Policy, name: &str| -> Vec<f32> {
+            let vars = p.vars();
+            let v = &vars.iter().find(|(n, _)| n == name).unwrap().1;
+            v.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let plain = Policy::new(&cfg, ModelKind::Plain, 5).unwrap();
+        let own = Policy::new(&cfg, ModelKind::Sep, 5).unwrap();
+        let shared = Policy::new(&cfg, ModelKind::Sep, 5).unwrap();
+        shared.share_latent_init(5).unwrap();
+        let peract = get(&plain, "latents");
+        assert!(peract.iter().any(|&x| x != 0.0));
+        assert_ne!(get(&own, "sep.latents.0"), get(&own, "sep.latents.1"));
+        assert_ne!(get(&own, "sep.latents.0"), peract);
+        for h in 0..cfg.bank_slots {
+            assert_eq!(get(&shared, &format!("sep.latents.{h}")), peract, "slot {h}");
+        }
+        for (name, _) in own.vars() {
+            if !name.starts_with("sep.latents.") {
+                assert_eq!(get(&own, &name), get(&shared, &name), "{name}");
+            }
+        }
+        // another seed, another array
+        let other = Policy::new(&cfg, ModelKind::Sep, 6).unwrap();
+        other.share_latent_init(6).unwrap();
+        assert_ne!(get(&other, "sep.latents.0"), peract);
+        assert!(plain.share_latent_init(5).is_err());
+    }
 
     #[test]
     fn seeded_policies_are_identical() {

@@ -106,7 +106,7 @@ mod tests {
         let (t, s) = (heads(0), heads(1));
         let lwf = Lwf { lambda: 1.0, tau: 2.0 };
         let srd =
-            NbAgent { lambda: 0.2, tau: 2.0, delta: 0.8, slots: crate::strategy::nbagent::SlotRule::Routed, sep: true, lora_first_stage: true, ssr: None };
+            NbAgent { lambda: 0.2, tau: 2.0, delta: 0.8, slots: crate::strategy::nbagent::SlotRule::Routed, sep: true, lora_first_stage: true, latent_init: Default::default(), ssr: None };
         // no memory samples in the chunk: LwF still distils the current skill's samples
         let memory = [false, false];
         assert!(lwf.distils(&memory) && !srd.distils(&memory));

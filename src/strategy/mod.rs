@@ -174,6 +174,11 @@ pub trait Strategy: Send + Sync {
     fn sep(&self) -> bool {
         self.model() == ModelKind::Sep
     }
+    /// Start every SEP slot's latents from PerAct's shared latent array (`[sep] latent_init =
+    /// "shared"`, `Policy::share_latent_init`).
+    fn shared_latent_init(&self) -> bool {
+        false
+    }
     /// SEP's threshold delta for a new bank (with `sep`).
     fn delta(&self) -> f32 {
         crate::model::policy::DELTA
@@ -332,7 +337,8 @@ mod tests {
                 delta: 0.8,
                 trains: nbagent::SlotRule::Opened,
                 enabled: true,
-                lora_first_stage: true
+                lora_first_stage: true,
+                latent_init: nbagent::LatentInit::Independent
             }
         );
         // a stored setting that has the table keeps it
@@ -374,6 +380,15 @@ mod tests {
         // only from the second; the shipped rule trains both from the first
         let later = base.replace("trains = \"routed\"", "trains = \"routed\"\nlora_first_stage = false");
         assert_eq!(run_label(&checked(&later).unwrap()), "nbagent/lora-later");
+        // `[sep] latent_init = "shared"`: a label of its own, and a first stage of its own
+        let shared = base.replace("trains = \"routed\"", "trains = \"routed\"\nlatent_init = \"shared\"");
+        assert_eq!(run_label(&checked(&shared).unwrap()), "nbagent/shared-latents");
+        let (a, b) = (for_method(&checked(&shared).unwrap()).unwrap(), for_method(&checked(base).unwrap()).unwrap());
+        assert!(a.shared_latent_init() && !b.shared_latent_init());
+        assert_ne!(a.first_stage(), b.first_stage());
+        let bad = base.replace("trains = \"routed\"", "trains = \"routed\"\nlatent_init = \"copied\"");
+        let err = format!("{:#}", checked(&bad).unwrap_err());
+        assert!(err.contains("latent_init") && err.contains("independent") && err.contains("shared"), "{err}");
         let mut bank = crate::model::sep::SkillBank::new(4, 2, 0.8);
         bank.learn(&[1.0, 0.0], 0);
         bank.record(0, 0, false);

@@ -54,6 +54,9 @@ pub const METHOD: Method = Method {
         if sep.enabled && !sep.lora_first_stage {
             v.push("lora-later".to_string());
         }
+        if sep.enabled && sep.latent_init == LatentInit::Shared {
+            v.push("shared-latents".to_string());
+        }
         if srd.lambda == 0.0 {
             v.push("no-srd".to_string());
         } else if srd.lambda != SrdOptions::default().lambda {
@@ -82,6 +85,7 @@ pub const METHOD: Method = Method {
             slots: sep.trains,
             sep: sep.enabled,
             lora_first_stage: sep.lora_first_stage,
+            latent_init: sep.latent_init,
             ssr: ssr.enabled.then_some(ssr),
         })
     },
@@ -102,6 +106,29 @@ pub enum SlotRule {
     Opened,
 }
 
+/// How SEP's skill latents start (`[sep] latent_init`). The paper adds a latent array to `S` for
+/// each new skill code and does not say how it starts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LatentInit {
+    /// Each slot its own draw from PerAct's latent initialisation (normal, std 0.02), keyed by
+    /// the slot's variable name: every slot starts as different noise (the rule of every run
+    /// before the key).
+    #[default]
+    Independent,
+    /// Every slot starts from the one array PerAct's shared latents start from with the same
+    /// seed: the first stage begins as PerAct exactly (with the LoRA's zero `B`), and a slot
+    /// opened later starts where the trunk, frozen by then, learned to read latents, as a new
+    /// slot's LoRA starts as the shared projection.
+    Shared,
+}
+
+impl LatentInit {
+    pub fn is_default(&self) -> bool {
+        *self == LatentInit::Independent
+    }
+}
+
 /// `[sep]`: the skill bank's threshold and which slots train.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -119,6 +146,9 @@ pub struct SepOptions {
     /// Written only when off.
     #[serde(skip_serializing_if = "is_true")]
     pub lora_first_stage: bool,
+    /// How the skill latents start ([`LatentInit`]). Written only when not the default.
+    #[serde(skip_serializing_if = "LatentInit::is_default")]
+    pub latent_init: LatentInit,
 }
 
 fn is_true(b: &bool) -> bool {
@@ -127,7 +157,13 @@ fn is_true(b: &bool) -> bool {
 
 impl Default for SepOptions {
     fn default() -> Self {
-        SepOptions { delta: 0.8, trains: SlotRule::Routed, enabled: true, lora_first_stage: true }
+        SepOptions {
+            delta: 0.8,
+            trains: SlotRule::Routed,
+            enabled: true,
+            lora_first_stage: true,
+            latent_init: LatentInit::Independent,
+        }
     }
 }
 
@@ -170,6 +206,8 @@ pub struct NbAgent {
     pub sep: bool,
     /// `[sep] lora_first_stage`.
     pub lora_first_stage: bool,
+    /// `[sep] latent_init`.
+    pub latent_init: LatentInit,
     /// SSR's options when `[ssr] enabled`.
     pub ssr: Option<super::ssr::SsrOptions>,
 }
@@ -201,7 +239,11 @@ impl Strategy for NbAgent {
     /// with the shipped run of their seed.
     fn first_stage(&self) -> Option<String> {
         let lora = if self.lora_first_stage { "" } else { " lora-later" };
-        Some(format!("NBAgent sep={} delta={}{lora} ssr={:?}", self.sep, self.delta, self.ssr))
+        let latents = if self.latent_init.is_default() { "" } else { " shared-latents" };
+        Some(format!("NBAgent sep={} delta={}{lora}{latents} ssr={:?}", self.sep, self.delta, self.ssr))
+    }
+    fn shared_latent_init(&self) -> bool {
+        self.sep && self.latent_init == LatentInit::Shared
     }
     fn ssr(&self) -> Option<super::ssr::SsrOptions> {
         self.ssr.clone()

@@ -410,6 +410,7 @@ mod tests {
             slots,
             sep: true,
             lora_first_stage: true,
+            latent_init: Default::default(),
             ssr: None,
         }
     }
