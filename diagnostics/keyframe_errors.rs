@@ -25,8 +25,11 @@ fn main() {
     let episodes: usize = args.get(3).map_or(12, |s| s.parse().expect("episodes: a number"));
     let first_seed: u64 =
         args.get(4).map_or(nbagent::eval::TEST_SEED_BASE, |s| s.parse().expect("first seed: a number"));
+    let cache = nbagent::lang::cache_dir(None);
     let (p, _) = checkpoint::open_policy(Path::new(&dir)).unwrap();
-    let enc = nbagent::lang::TextEncoder::load(&nbagent::lang::cache_dir(None), p.cfg.lang_len).unwrap();
+    // a model that lifts the teacher's features into its voxels reads the front map of every frame
+    let p = p.with_lifter(&cache).unwrap();
+    let enc = nbagent::lang::TextEncoder::load(&cache, p.cfg.lang_len).unwrap();
     let sim = SimConfig::default_preset();
     let bins = ActionBins::new(GridSpec::rlbench(p.cfg.action_grid()).unwrap());
     let mut observer = nbagent::model::input::Observer::for_model(&p.cfg).unwrap();
@@ -52,7 +55,12 @@ fn main() {
             // the first chain: the scene before the first action, then keyframe to keyframe
             for (t, pair) in te.pairs.iter().take(chain).enumerate() {
                 let o = te.obs.iter().find(|o| o.step == pair.obs_step).unwrap();
-                let obs = observer.observe(&te.points(o), &o.rgb, pair.open_amount, pair.t, lang.clone()).unwrap();
+                let (width, height) = (te.camera.intrinsics.width, te.camera.intrinsics.height);
+                let frame =
+                    nbagent::sim::Frame { width, height, rgb: o.rgb.clone(), depth: Vec::new(), seg: Vec::new() };
+                let obs = p
+                    .observe_frame(&mut observer, &frame, &te.points(o), pair.open_amount, pair.t, lang.clone())
+                    .unwrap();
                 let acted = p.act(&obs, slot).unwrap();
                 let d = acted.discrete;
                 dists.push((acted.action.position - pair.action.position).length());
