@@ -155,6 +155,11 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
     }
     let o = sweep("stopped", &["--dry-run"]);
     assert!(text(&o).contains("0 finished, 4 to resume, 0 new"), "{}", text(&o));
+    // the plan counts what the checkpoints have not done: 4 runs of 6 + 5 iterations, some done
+    let t = text(&o);
+    let plan = t.lines().find(|l| l.starts_with("plan: ")).unwrap_or_else(|| panic!("{t}"));
+    let left: u64 = plan["plan: ".len()..].split(' ').next().unwrap().parse().unwrap();
+    assert!(plan.contains(" of 44 iterations to train (0 taken") && left > 0 && left < 44, "{t}");
     let o = sweep("stopped", &[]);
     assert!(o.status.success(), "{}", text(&o));
     // a finished sweep started again skips both runs
@@ -206,12 +211,41 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
         a.extend_from_slice(extra);
         nbagent(&a, dir)
     };
+    // planned before anything is on disk: the first run trains its first stage (6 iterations),
+    // each of the five after it takes it from the plan's runs before it and trains only the 3
+    // that check the bits; every run evaluates 4 skills x 2 episodes after each of its 2 stages
+    let o = sweep("shared", &["--dry-run"]);
+    let t = text(&o);
+    assert!(t.contains("tiny-sweep-ft-seed0 (New): 11 of 11 iterations to train, 16 test episodes"), "{t}");
+    assert!(t.contains("tiny-sweep-ft-seed0, planned before it): 8 of 11 iterations to train"), "{t}");
+    assert!(
+        t.contains("plan: 51 of 66 iterations to train (15 taken with shared first stages), 96 test episodes"),
+        "{t}"
+    );
+    assert!(!dir.join("shared").exists(), "a dry run writes nothing");
     let o = sweep("alone", &["--no-share-first-stage"]);
     assert!(o.status.success() && !text(&o).contains("first stage taken"), "{}", text(&o));
+    let t = text(&sweep("alone", &["--dry-run", "--no-share-first-stage"]));
+    assert!(t.contains("plan: 0 of 66 iterations to train (0 taken with shared first stages), 0 test episodes"), "{t}");
     let o = sweep("shared", &["--results", "kept"]);
     let t = text(&o);
     assert!(o.status.success(), "{t}");
     assert_eq!(t.matches("first stage taken from").count(), 5, "{t}");
+    // runs finished only in `--results` (their run directories gone with a machine) are skipped,
+    // not trained again; one whose kept setting is not the planned one is reported by name
+    let o = sweep("elsewhere", &["--results", "kept", "--dry-run"]);
+    let t = text(&o);
+    assert!(t.contains("0 finished, 0 to resume, 0 new, 6 finished in kept only"), "{t}");
+    assert!(t.contains("plan: 0 of 66 iterations to train"), "{t}");
+    let o = sweep("elsewhere", &["--results", "kept"]);
+    let t = text(&o);
+    assert!(o.status.success() && t.matches("finished before (its small files in kept/").count() == 6, "{t}");
+    assert!(!dir.join("elsewhere").exists(), "nothing trained: {t}");
+    let o = sweep("elsewhere", &["--results", "kept", "--eval-episodes", "1"]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(t.contains("kept/tiny-sweep-ft-seed0 holds a finished run of another setting"), "{t}");
+    assert!(!dir.join("elsewhere").exists(), "nothing trained over it: {t}");
     // every method's first-stage weights and moments: one set of bits
     let ck = |runs: &str, m: &str, f: &str| {
         sha(&std::fs::read(dir.join(format!("{runs}/tiny-sweep-{m}-seed0/checkpoints/stage0-iter0000006/{f}")))

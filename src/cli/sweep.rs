@@ -122,6 +122,9 @@ pub enum State {
     /// Checkpoints or a setting, no finished results yet.
     Resumable,
     Finished,
+    /// Not in the run directory, but finished in `--results` (its small files: a run whose
+    /// checkpoints went with a machine): skipped, not trained again.
+    Kept,
 }
 
 pub fn state_of(dir: &Path) -> State {
@@ -134,6 +137,14 @@ pub fn state_of(dir: &Path) -> State {
         State::Resumable
     } else {
         State::New
+    }
+}
+
+/// [`state_of`] the run directory, and a new run that `results` holds finished is [`State::Kept`].
+pub fn state_with(dir: &Path, results: Option<&Path>) -> State {
+    match (state_of(dir), results.zip(dir.file_name())) {
+        (State::New, Some((r, name))) if state_of(&r.join(name)) == State::Finished => State::Kept,
+        (s, _) => s,
     }
 }
 
@@ -244,6 +255,25 @@ fn summary_line(dir: &Path) -> String {
     }
 }
 
+/// Where `--results` keeps run `p`'s small files.
+fn kept_dir(a: &SweepArgs, p: &Planned) -> PathBuf {
+    a.results.as_deref().unwrap_or(Path::new(".")).join(p.dir.file_name().unwrap_or_default())
+}
+
+/// Why a run finished only in `--results` is not the planned one (it was trained with another
+/// setting), or `None` when it is: such a run is reported, not trained over.
+fn kept_differs(a: &SweepArgs, p: &Planned) -> Option<String> {
+    let dir = kept_dir(a, p);
+    match crate::experiment::setting_differs(&dir, &p.setting) {
+        Ok(keys) if keys.is_empty() => None,
+        Ok(keys) => Some(format!(
+            "{} holds a finished run of another setting (differs in {keys:?}); move it away to train this one",
+            dir.display()
+        )),
+        Err(e) => Some(format!("{e:#}")),
+    }
+}
+
 /// A finished run of the sweep: skipped (its small files kept in `results`), or, when it holds a
 /// run of another setting (e.g. one trained before a key was added with another default), reported
 /// and not counted as done: the returned reason.
@@ -264,43 +294,120 @@ fn finished(p: &Planned, label: &str, results: Option<&Path>) -> Result<Option<S
     Ok(None)
 }
 
-/// `--dry-run`: each run with its state, a resumable one's setting check, and where a new one's
-/// first stage would come from as things stand now.
+/// What a planned run has left to do, as things stand: iterations to train (of its total) and
+/// closed-loop test episodes to play, for `--dry-run`'s plan.
+#[derive(Debug, Default, Clone, Copy, PartialEq, Eq)]
+pub struct Work {
+    pub train: u64,
+    pub total: u64,
+    /// Iterations of a first stage taken from another run (on disk, or planned before this one).
+    pub shared: u64,
+    pub episodes: u64,
+}
+
+/// The work left in run `dir` of `setting`: what its last checkpoint and `results.json` have not
+/// done, less the first stage when `shared` (a donor will give it: the run then trains only the
+/// iterations that check the donor's bits, and evaluates the stage itself).
+pub fn work_left(dir: &Path, setting: &crate::config::Setting, state: &State, shared: bool) -> Work {
+    let its: Vec<u64> = setting.stages.iter().map(|s| s.iterations).collect();
+    let total: u64 = its.iter().sum();
+    let per_stage =
+        |m: usize| crate::experiment::results::skills_after(setting, m).len() as u64 * setting.eval.episodes as u64;
+    let (done, evaluated) = match state {
+        State::Finished | State::Kept => return Work { total, ..Work::default() },
+        State::New => (0, 0),
+        State::Resumable => {
+            let done = crate::train::checkpoint::latest(dir)
+                .ok()
+                .flatten()
+                .and_then(|ck| crate::train::checkpoint::read_state(&ck).ok())
+                .map_or(0, |st| its[..st.stage.min(its.len())].iter().sum::<u64>() + st.iteration);
+            let evaluated = Results::read(&dir.join("results.json")).map_or(0, |r| r.matrix.rows.len());
+            (done, evaluated)
+        }
+    };
+    let shared = match (shared, share::verify_iterations(setting)) {
+        (true, Some(v)) if done == 0 => its[0] - v,
+        _ => 0,
+    };
+    let episodes = (evaluated..its.len()).map(per_stage).sum();
+    Work { train: total - done.min(total) - shared, total, shared, episodes }
+}
+
+/// `--dry-run`: each run with its state, a resumable one's setting check, where a new one's first
+/// stage would come from (a finished run on disk, or a run planned before it, once that one has
+/// trained it), and the work left: per run and for the whole plan.
 fn print_plan(a: &SweepArgs, planned: &[Planned], states: &[State]) {
     let n = planned.len();
+    let mut sum = Work::default();
     for (k, (p, s)) in planned.iter().zip(states).enumerate() {
         let other = match s {
             State::New => String::new(),
+            State::Kept => kept_differs(a, p).map(|w| format!(": {w}")).unwrap_or_default(),
             _ => match crate::experiment::setting_differs(&p.dir, &p.setting) {
                 Ok(keys) if keys.is_empty() => String::new(),
                 Ok(keys) => format!(", of another setting: differs in {keys:?}"),
                 Err(e) => format!(", unreadable: {e:#}"),
             },
         };
-        // where a new run's first stage would come from, as things stand now
         let from = match (s, a.no_share_first_stage) {
             (State::New, false) => share::find(&p.dir, &p.setting, a.threads, true, "")
-                .map(|d| format!(", first stage from {}", d.dir.display()))
-                .unwrap_or_default(),
-            _ => String::new(),
+                .map(|d| d.dir.display().to_string())
+                .or_else(|| {
+                    // a run planned before it that will train its first stage here
+                    let trains = |j: &usize| matches!(states[*j], State::New | State::Resumable);
+                    let earlier =
+                        (0..k).filter(trains).map(|j| &planned[j]).find(|q| share::would_share(&q.setting, &p.setting));
+                    earlier.map(|q| format!("{}, planned before it", q.dir.display()))
+                }),
+            _ => None,
         };
-        println!("run {}/{n}: {} ({s:?}{other}{from})", k + 1, p.dir.display());
+        let w = work_left(&p.dir, &p.setting, s, from.is_some());
+        let from = from.map(|d| format!(", first stage from {d}")).unwrap_or_default();
+        println!(
+            "run {}/{n}: {} ({s:?}{other}{from}): {} of {} iterations to train, {} test episodes",
+            k + 1,
+            p.dir.display(),
+            w.train,
+            w.total,
+            w.episodes
+        );
+        sum = Work {
+            train: sum.train + w.train,
+            total: sum.total + w.total,
+            shared: sum.shared + w.shared,
+            episodes: sum.episodes + w.episodes,
+        };
     }
+    println!(
+        "plan: {} of {} iterations to train ({} taken with shared first stages), {} test episodes",
+        sum.train, sum.total, sum.shared, sum.episodes
+    );
+}
+
+/// The sweep's first line: how many runs, and in which state.
+fn print_counts(a: &SweepArgs, states: &[State]) {
+    let count = |s: State| states.iter().filter(|x| **x == s).count();
+    let kept = match (count(State::Kept), a.results.as_deref()) {
+        (0, _) | (_, None) => String::new(),
+        (k, Some(r)) => format!(", {k} finished in {} only", r.display()),
+    };
+    println!(
+        "sweep: {} run(s){}: {} finished, {} to resume, {} new{kept}",
+        states.len(),
+        a.shard.as_deref().map(|s| format!(" (shard {s})")).unwrap_or_default(),
+        count(State::Finished),
+        count(State::Resumable),
+        count(State::New)
+    );
 }
 
 pub fn run(a: SweepArgs) -> Result<i32> {
     let planned = plan(&a)?;
     crate::util::set_compute_threads(a.threads);
     let n = planned.len();
-    let states: Vec<State> = planned.iter().map(|p| state_of(&p.dir)).collect();
-    let count = |s: State| states.iter().filter(|x| **x == s).count();
-    println!(
-        "sweep: {n} run(s){}: {} finished, {} to resume, {} new",
-        a.shard.as_deref().map(|s| format!(" (shard {s})")).unwrap_or_default(),
-        count(State::Finished),
-        count(State::Resumable),
-        count(State::New)
-    );
+    let states: Vec<State> = planned.iter().map(|p| state_with(&p.dir, a.results.as_deref())).collect();
+    print_counts(&a, &states);
     if a.dry_run {
         print_plan(&a, &planned, &states);
         return Ok(0);
@@ -317,6 +424,16 @@ pub fn run(a: SweepArgs) -> Result<i32> {
             p.setting.seed,
             if p.setting.order == 1 { String::new() } else { format!(" order {}", p.setting.order) }
         );
+        if s == State::Kept {
+            match kept_differs(&a, p) {
+                Some(why) => {
+                    eprintln!("{label}{why}");
+                    failed.push((p.dir.clone(), why));
+                }
+                None => println!("{label}finished before (its small files in {}), skipped", kept_dir(&a, p).display()),
+            }
+            continue;
+        }
         if s == State::Finished {
             if let Some(why) = finished(p, &label, a.results.as_deref())? {
                 failed.push((p.dir.clone(), why));

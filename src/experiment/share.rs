@@ -185,9 +185,8 @@ pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label
         .filter(|p| p.join("setting.json").is_file())
         .collect();
     dirs.sort();
-    let key = crate::strategy::for_method(setting).ok().and_then(|s| s.first_stage());
     for d in dirs.iter().filter(|d| d.file_name() != own.file_name()) {
-        if !is_candidate(d, setting, key.as_deref()) {
+        if !is_candidate(d, setting) {
             continue;
         }
         match check(d, setting, threads, evaluate) {
@@ -198,23 +197,28 @@ pub fn find(own: &Path, setting: &Setting, threads: usize, evaluate: bool, label
     None
 }
 
-/// Is run `dir` one that could give `setting` its first stage, before the checks: the same first
-/// stage (the setting but its later stages, [`first_stage_part`]) and seed, a method with the
-/// same first-stage key, and that stage finished (a run of another setting or method, or one
-/// still in its first stage, is passed over without a word)?
-fn is_candidate(dir: &Path, setting: &Setting, key: Option<&str>) -> bool {
+/// Is run `dir` one that could give `setting` its first stage, before the checks: a run of a
+/// setting that [`would_share`] it, with that stage finished (a run of another setting or method,
+/// or one still in its first stage, is passed over without a word)?
+fn is_candidate(dir: &Path, setting: &Setting) -> bool {
     let Ok(text) = std::fs::read_to_string(dir.join("setting.json")) else { return false };
     let Ok(stored) = crate::strategy::stored_setting(&text, &crate::config::Source(dir.join("setting.json"))) else {
         return false;
     };
-    let theirs = crate::strategy::for_method(&stored).ok().and_then(|s| s.first_stage());
     let ck = checkpoint::stage_dir(dir, 0, setting.stages[0].iterations);
-    let same_first = matches!((first_stage_part(&stored), first_stage_part(setting)), (Ok(a), Ok(b)) if a == b);
-    same_first
-        && stored.seed == setting.seed
-        && theirs.is_some()
-        && theirs.as_deref() == key
-        && checkpoint::read_state(&ck).is_ok_and(|st| st.stage_done)
+    would_share(&stored, setting) && checkpoint::read_state(&ck).is_ok_and(|st| st.stage_done)
+}
+
+/// Would a run of `run` take its first stage from a run of `donor` once that one has finished
+/// it: the same first stage (the setting but its later stages, [`first_stage_part`]) and seed, a
+/// method whose first stage is shared with the same key, and enough iterations to check the bits
+/// ([`verify_iterations`])? What [`find`] asks of a run on disk before [`check`]; `sweep
+/// --dry-run` asks it of the runs planned before this one.
+pub fn would_share(donor: &Setting, run: &Setting) -> bool {
+    let key = |s: &Setting| crate::strategy::for_method(s).ok().and_then(|m| m.first_stage());
+    let same_first = matches!((first_stage_part(donor), first_stage_part(run)), (Ok(a), Ok(b)) if a == b);
+    let theirs = key(donor);
+    same_first && donor.seed == run.seed && theirs.is_some() && theirs == key(run) && verify_iterations(run).is_some()
 }
 
 /// The first stage's lines of a run's log up to iteration `v`, as text without the it/s (the
