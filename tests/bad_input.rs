@@ -255,6 +255,8 @@ fn bad_input_is_refused_by_name_and_changes_nothing() {
         (&["teacher", "--suite", "kitchen", "--skills", "lamp_on"], "lamp_on"),
         (&["teacher", "--suite", "kitchen", "--episodes", "0"], "--episodes 0"),
         (&["teacher", "--suite", "kitchen", "--threads", "0"], "--threads 0"),
+        (&["teacher", "--suite", "kitchen", "--views", "0"], "--views 0"),
+        (&["teacher", "--suite", "kitchen", "--keyframes", "some"], "--keyframes \"some\""),
         (&["teacher", "--suite", "kitchen", "--data", "nowhere"], "nowhere"),
         (&["teacher", "--suite", "kitchen", "--data", "afile"], "--data afile"),
         // folder flags that name a file

@@ -97,3 +97,75 @@ fn the_teachers_batched_maps_are_each_views_own() {
     }
     assert!(t.maps(&rgb[..100], n, 64).is_err());
 }
+
+/// The cache computes only the maps training reads (the frames the pairs observe, the kept ring
+/// views), each the bits the network gives that view alone; a second read computes nothing; a
+/// wider want completes the cache without changing what it held.
+#[test]
+fn the_cache_holds_what_training_reads_and_completes_itself() {
+    use nbagent::data::KeyframeRule;
+    use nbagent::teacher::cache::{episode_maps, LazyTeacher, Origin, Teacher, Wanted};
+    let cfg = nbagent::config::SimConfig::default_preset();
+    let spec = nbagent::sim::tasks::lookup("pick_up_cup").unwrap();
+    let (ep, _) = nbagent::data::record::record_expert(spec, &cfg, 2, 5, true).unwrap();
+    let dir = std::env::temp_dir().join(format!("nbagent-teacher-want-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("ep_0000.safetensors");
+    ep.write(&file).unwrap();
+    let bytes = std::fs::read(&file).unwrap();
+    let ep = nbagent::data::episode::Episode::from_bytes(&bytes, &file).unwrap();
+    let cache = nbagent::lang::cache_dir(None);
+    let lazy = LazyTeacher::new(&cache);
+
+    let (nv, s) = (ep.frames.view_extrinsics.len(), ep.frames.view_size);
+    let want = nbagent::train::data::wanted_maps(&ep, 7, KeyframeRule::NoRests);
+    assert_eq!(nv, 21);
+    assert_eq!(want.views, vec![0, 3, 6, 9, 12, 15, 18]);
+    assert!(!want.steps.is_empty() && want.steps.len() < ep.frames.steps.len(), "{:?}", want.steps);
+    let (maps, origin) = episode_maps(&lazy, &file, &bytes, &ep, &want).unwrap();
+    assert_eq!(
+        (origin, maps.steps.clone(), maps.views.clone()),
+        (Origin::Built, want.steps.clone(), want.views.clone())
+    );
+
+    // each map is the network's for that view alone, to the bit (after f16)
+    let t = Teacher::load(&cache).unwrap();
+    let one = s * s * 3;
+    for (i, &step) in want.steps.iter().enumerate().step_by(2) {
+        let frame = ep.frames.steps.iter().position(|&x| x == step).unwrap();
+        for &v in &[0usize, 9, 18] {
+            let at = (frame * nv + v) * one;
+            let alone: Vec<half::f16> =
+                t.maps(&ep.frames.view_rgb[at..at + one], 1, s).unwrap().into_iter().map(half::f16::from_f32).collect();
+            let j = maps.views.iter().position(|&x| x == v).unwrap();
+            assert_eq!(maps.map(i, j), &alone[..], "step {step}, view {v}");
+        }
+    }
+
+    // read again: nothing computed, the same maps
+    let (again, origin) = episode_maps(&lazy, &file, &bytes, &ep, &want).unwrap();
+    assert_eq!(origin, Origin::Read);
+    assert_eq!(again.data, maps.data);
+
+    // more views and every frame: computed and added; the maps held before keep their bits
+    let wide = Wanted::new(ep.frames.steps.clone(), vec![0, 1, 3, 6, 9, 12, 15, 18]);
+    let (all, origin) = episode_maps(&lazy, &file, &bytes, &ep, &wide).unwrap();
+    assert_eq!(origin, Origin::Built);
+    assert_eq!(all.steps, ep.frames.steps);
+    for &step in &want.steps {
+        for &v in &want.views {
+            assert_eq!(all.at(step, v), maps.at(step, v), "step {step}, view {v}");
+        }
+    }
+    let (sub, origin) = episode_maps(&lazy, &file, &bytes, &ep, &want).unwrap();
+    assert_eq!((origin, &sub.data), (Origin::Read, &maps.data));
+
+    // a step that was not recorded, a view past the ring: errors naming them
+    let bad = Wanted::new(vec![usize::MAX], vec![0]);
+    let err = episode_maps(&lazy, &file, &bytes, &ep, &bad).unwrap_err().to_string();
+    assert!(err.contains("no recorded frame"), "{err}");
+    let err =
+        episode_maps(&lazy, &file, &bytes, &ep, &Wanted::new(want.steps.clone(), vec![21])).unwrap_err().to_string();
+    assert!(err.contains("view 21"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

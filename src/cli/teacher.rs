@@ -1,7 +1,8 @@
 //! `nbagent teacher`: SSR's semantic targets ahead of training. Computes (or finds current) the
-//! teacher's feature maps of every recorded NeRF view of a suite's training demonstrations, the
-//! cache `teacher::cache` keeps next to each episode and training reads, and prints per skill how
-//! many were built or read, the time, the cache's size on disk and the maps' rms. Training builds
+//! teacher's feature maps that training reads of a suite's training demonstrations (the frames
+//! their pairs observe, the `--views` ring views; `--all`: every recorded frame and view), the
+//! cache `teacher::cache` keeps next to each episode, and prints per skill how many were built
+//! or read, the maps, the time, the cache's size on disk and the maps' rms. Training builds
 //! a missing or stale cache itself; this command does it once for a suite (e.g. on a cluster's
 //! login node, before a sweep).
 
@@ -32,6 +33,17 @@ pub struct TeacherArgs {
     /// Where the teacher's weights are cached (as the text encoder's).
     #[arg(long)]
     pub cache_dir: Option<PathBuf>,
+    /// Ring views a frame, as a setting's `[ssr] views` keeps them (evenly spaced; 7 in the shipped
+    /// settings): only those go through the network.
+    #[arg(long, default_value_t = 7)]
+    pub views: usize,
+    /// The keyframes training targets, as a setting's `[train] keyframes` (`no-rests` in the
+    /// shipped settings, or `all`): only the frames its pairs observe go through the network.
+    #[arg(long, default_value = "no-rests")]
+    pub keyframes: String,
+    /// Every recorded frame and every ring view instead (what any setting could read).
+    #[arg(long)]
+    pub all: bool,
 }
 
 pub fn run(a: TeacherArgs) -> Result<i32> {
@@ -44,6 +56,14 @@ pub fn run(a: TeacherArgs) -> Result<i32> {
             bail!("--threads {t}: give 1 to 1024");
         }
     }
+    if !(1..=256).contains(&a.views) {
+        bail!("--views {}: give 1 to 256 (a setting's `[ssr] views`)", a.views);
+    }
+    let rule = match a.keyframes.as_str() {
+        "all" => crate::data::KeyframeRule::All,
+        "no-rests" => crate::data::KeyframeRule::NoRests,
+        k => bail!("--keyframes {k:?}: give all or no-rests (a setting's `[train] keyframes`)"),
+    };
     if let Some(d) = &a.cache_dir {
         crate::util::check_dir_flag("--cache-dir", d)?;
     }
@@ -55,13 +75,18 @@ pub fn run(a: TeacherArgs) -> Result<i32> {
     crate::util::set_compute_threads(threads);
     let teacher = LazyTeacher::new(&crate::lang::cache_dir(a.cache_dir.as_deref()));
     println!(
-        "{} block {} (the view upsampled 2x); training divides the maps by {}; {threads} thread(s)",
+        "{} block {} (the view upsampled 2x); training divides the maps by {}; {}; {threads} thread(s)",
         cache::NAME,
         cache::BLOCK,
-        cache::SCALE
+        cache::SCALE,
+        if a.all {
+            "every recorded frame and ring view".to_string()
+        } else {
+            format!("{} ring view(s) of the frames the pairs observe (keyframes: {})", a.views, a.keyframes)
+        }
     );
     println!();
-    println!("| skill | episodes | built | read | views | seconds | cache MB | rms |");
+    println!("| skill | episodes | built | read | maps | seconds | cache MB | rms |");
     println!("|---|---|---|---|---|---|---|---|");
     let start = Instant::now();
     let (mut all_views, mut all_bytes, mut all_sq, mut all_n, mut all_built) = (0usize, 0u64, 0f64, 0usize, 0usize);
@@ -71,10 +96,16 @@ pub fn run(a: TeacherArgs) -> Result<i32> {
             let f = &files[i];
             let bytes = std::fs::read(f).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", f.display()))?;
             let ep = crate::data::episode::Episode::from_bytes(&bytes, f)?;
-            let (maps, origin) = cache::episode_maps(&teacher, f, &bytes, &ep)?;
+            let want = if a.all {
+                let nv = ep.frames.view_extrinsics.len();
+                cache::Wanted::new(ep.frames.steps.clone(), (0..nv).collect())
+            } else {
+                crate::train::data::wanted_maps(&ep, a.views, rule)
+            };
+            let (maps, origin) = cache::episode_maps(&teacher, f, &bytes, &ep, &want)?;
             let sq: f64 = maps.data.iter().map(|x| (x.to_f32() as f64).powi(2)).sum();
             let size = std::fs::metadata(cache::cache_path(f)).map_or(0, |m| m.len());
-            Ok((origin, maps.steps.len() * maps.views, sq, maps.data.len(), size))
+            Ok((origin, maps.steps.len() * maps.views.len(), sq, maps.data.len(), size))
         });
         let done = done.into_iter().collect::<Result<Vec<_>>>()?;
         let built = done.iter().filter(|d| d.0 == Origin::Built).count();
@@ -99,7 +130,7 @@ pub fn run(a: TeacherArgs) -> Result<i32> {
     }
     println!();
     println!(
-        "{} skill(s): {all_built} episode cache(s) built, {all_views} views, {:.1} s, {:.1} MB on disk; maps' rms {:.4} \
+        "{} skill(s): {all_built} episode cache(s) built, {all_views} maps, {:.1} s, {:.1} MB on disk; maps' rms {:.4} \
          ({:.4} after the divisor)",
         skills.len(),
         start.elapsed().as_secs_f64(),

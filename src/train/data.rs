@@ -13,6 +13,7 @@ use crate::lang::{Encoded, TextEncoder};
 use crate::model::input::{ModelInput, Observation, Observer};
 use crate::model::perceiver::QTargets;
 use crate::sim::{Camera, Intrinsics, Pose};
+use crate::teacher::cache::Wanted;
 use crate::voxel::{ActionBins, GridSpec, CHANNELS};
 use anyhow::{bail, Context, Result};
 use candle_core::{Device, Tensor};
@@ -100,9 +101,7 @@ impl TrainEpisode {
             pose: Pose::from_mat4(rapier3d::glamx::Mat4::from_cols_array(&f.extrinsics)),
         };
         let pairs = training_pairs_of(ep, &crate::data::keyframes::kept(rule, &ep.states, &ep.keyframes));
-        let mut need: Vec<usize> = pairs.iter().map(|p| p.obs_step).collect();
-        need.sort_unstable();
-        need.dedup();
+        let need = observed_steps(&pairs);
         let px = f.width * f.height;
         let nv = f.view_extrinsics.len();
         let one = f.view_size * f.view_size * 3;
@@ -114,8 +113,7 @@ impl TrainEpisode {
                 file.display()
             );
         }
-        // evenly spaced over the ring
-        let kept: Vec<usize> = (0..views.min(nv)).map(|j| j * nv / views.min(nv).max(1)).collect();
+        let kept = ring_views(nv, views);
         let mut obs = Vec::with_capacity(need.len());
         for step in need {
             let Some(i) = f.steps.iter().position(|&s| s == step) else {
@@ -123,22 +121,26 @@ impl TrainEpisode {
             };
             let sem = match maps.filter(|_| views > 0) {
                 Some(m) => {
-                    let Some(mi) = m.steps.iter().position(|&s| s == step) else {
-                        bail!("{}: the teacher's cache has no maps of step {step}", file.display());
-                    };
                     // the network's values over SSR's divisor
                     let inv = 1.0 / crate::teacher::cache::SCALE;
-                    kept.iter().flat_map(|&j| m.map(mi, j)).map(|x| half::f16::from_f32(x.to_f32() * inv)).collect()
+                    let mut sem = Vec::with_capacity(kept.len() * m.dims.0 * m.dims.1 * m.dims.2);
+                    for &j in &kept {
+                        let Some(map) = m.at(step, j) else {
+                            bail!("{}: the teacher's maps lack view {j} of step {step}", file.display());
+                        };
+                        sem.extend(map.iter().map(|x| half::f16::from_f32(x.to_f32() * inv)));
+                    }
+                    sem
                 }
                 None => Vec::new(),
             };
             let front = match front {
                 Some(m) => {
-                    let Some(mi) = m.steps.iter().position(|&s| s == step) else {
-                        bail!("{}: the teacher's front cache has no map of step {step}", file.display());
+                    let Some(map) = m.at(step, 0) else {
+                        bail!("{}: the teacher's front maps lack step {step}", file.display());
                     };
                     let inv = 1.0 / crate::teacher::cache::SCALE;
-                    m.map(mi, 0).iter().map(|x| half::f16::from_f32(x.to_f32() * inv)).collect()
+                    map.iter().map(|x| half::f16::from_f32(x.to_f32() * inv)).collect()
                 }
                 None => Vec::new(),
             };
@@ -240,6 +242,28 @@ pub fn load_skill(data: &Path, skill: &str, n: usize, threads: usize) -> Result<
     load_skill_with(data, skill, n, threads, &Keep::default())
 }
 
+/// The steps the pairs observe, sorted, each once: the frames training reads of an episode.
+pub fn observed_steps(pairs: &[Pair]) -> Vec<usize> {
+    let mut need: Vec<usize> = pairs.iter().map(|p| p.obs_step).collect();
+    need.sort_unstable();
+    need.dedup();
+    need
+}
+
+/// The `views` of a ring of `nv` NeRF views that SSR keeps: evenly spaced over the ring, from view
+/// 0 (all of them when `views >= nv`; none for 0).
+pub fn ring_views(nv: usize, views: usize) -> Vec<usize> {
+    let k = views.min(nv);
+    (0..k).map(|j| j * nv / k).collect()
+}
+
+/// The maps the teacher computes for `ep` when training keeps `views` ring views and targets the
+/// keyframes `rule` keeps: the frames its pairs observe, those views.
+pub fn wanted_maps(ep: &Episode, views: usize, rule: crate::data::KeyframeRule) -> Wanted {
+    let pairs = training_pairs_of(ep, &crate::data::keyframes::kept(rule, &ep.states, &ep.keyframes));
+    Wanted::new(observed_steps(&pairs), ring_views(ep.frames.view_extrinsics.len(), views))
+}
+
 /// What [`load_skill_with`] keeps of each episode beyond the front camera's depth and colour.
 #[derive(Default)]
 pub struct Keep<'a> {
@@ -277,9 +301,10 @@ pub fn load_skill_with(data: &Path, skill: &str, n: usize, threads: usize, keep:
                 built.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             }
         };
+        let want = wanted_maps(&ep, views, keep.rule);
         let maps = match keep.ring_teacher.filter(|_| views > 0) {
             Some(t) => {
-                let (m, origin) = crate::teacher::cache::episode_maps(t, f, &bytes, &ep)?;
+                let (m, origin) = crate::teacher::cache::episode_maps(t, f, &bytes, &ep, &want)?;
                 count(origin);
                 Some(m)
             }
@@ -287,7 +312,7 @@ pub fn load_skill_with(data: &Path, skill: &str, n: usize, threads: usize, keep:
         };
         let front = match keep.front_teacher {
             Some(t) => {
-                let (m, origin) = crate::teacher::cache::front_maps(t, f, &bytes, &ep)?;
+                let (m, origin) = crate::teacher::cache::front_maps(t, f, &bytes, &ep, &want.steps)?;
                 count(origin);
                 Some(m)
             }
