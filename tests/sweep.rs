@@ -198,8 +198,9 @@ fn an_interrupted_sweep_ends_as_an_uninterrupted_one() {
 /// The six methods whose first stage is PerAct's plain training give it the same bits, and a run
 /// that takes it from another (`experiment::share`) ends with the files of a run that trained it
 /// itself, its first-stage checkpoints before the last and the record of the donor aside. A
-/// donor whose logged bits differ is not taken; one of another setting, or a method that does not
-/// share, is refused by name before anything is written.
+/// donor whose logged bits differ is not taken; one of another setting, or of a method with
+/// another first-stage key, is refused by name before anything is written. C-LoRA's runs share
+/// a key of their own.
 #[test]
 fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     let tmp = tiny_setting();
@@ -337,6 +338,28 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
     assert_eq!(got, want, "tiny-later: the files of the run that trained its own first stage");
 
+    // C-LoRA's runs share a first stage of their own (the model with zero adapters): planned in
+    // one sweep, tiny-later's C-LoRA run takes tiny-sweep's and ends with the files of one that
+    // trained it itself
+    for (runs, share) in [("clora-alone", false), ("clora-shared", true)] {
+        let mut a = vec!["sweep", "--settings", "tiny.toml,later.toml", "--methods", "clora", "--runs", runs];
+        if !share {
+            a.push("--no-share-first-stage");
+        }
+        let o = nbagent(&a, dir);
+        assert!(o.status.success(), "{}", text(&o));
+        assert_eq!(text(&o).matches("first stage taken from").count(), share as usize, "{}", text(&o));
+    }
+    assert_eq!(
+        snapshot(&dir.join("clora-shared/tiny-sweep-clora-seed0")),
+        snapshot(&dir.join("clora-alone/tiny-sweep-clora-seed0"))
+    );
+    let mut got = snapshot(&dir.join("clora-shared/tiny-later-clora-seed0"));
+    let mut want = snapshot(&dir.join("clora-alone/tiny-later-clora-seed0"));
+    assert!(got.remove(&PathBuf::from("first_stage.json")).is_some());
+    want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
+    assert_eq!(got, want, "tiny-later C-LoRA: the files of the run that trained its own first stage");
+
     // a donor whose bits differ (its logged loss changed) is compared and not taken
     let bad = dir.join("tampered/tiny-sweep-er-seed0");
     std::fs::create_dir_all(&bad).unwrap();
@@ -364,7 +387,7 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     for (setting, method, from, want) in [
         ("other.toml", "er", "alone/tiny-sweep-ft-seed0", "differs in [\"train\"]"),
         ("tiny.toml", "nbagent", "alone/tiny-sweep-ft-seed0", "not shared with this one's"),
-        ("tiny.toml", "clora", "alone/tiny-sweep-ft-seed0", "its first stage is not shared"),
+        ("tiny.toml", "clora", "alone/tiny-sweep-ft-seed0", "not shared with this one's (C-LoRA's first stage"),
         ("tiny.toml", "er", "alone/none", "not a run directory"),
     ] {
         let o = nbagent(

@@ -165,7 +165,10 @@ fn sharers(setting: &Setting) -> String {
         })
         .map(|m| m.name)
         .collect();
-    format!("those that are: {}, NBAgent with the runs of its own SEP and SSR options", names.join(", "))
+    format!(
+        "those that are: {}; C-LoRA only with C-LoRA's runs, NBAgent with those of its own SEP and SSR options",
+        names.join(", ")
+    )
 }
 
 /// A donor for the run of `setting` in `own` among the other run directories beside it: the first

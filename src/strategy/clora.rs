@@ -68,6 +68,9 @@ impl Default for CLoraOptions {
     }
 }
 
+/// C-LoRA's first-stage key ([`Strategy::first_stage`]).
+pub const FIRST_STAGE: &str = "C-LoRA's first stage (the model with zero adapters)";
+
 /// The default weight of the self-regularisation (see [`CLoraOptions::lambda`]).
 pub const LAMBDA: f64 = 1.0;
 
@@ -91,6 +94,13 @@ impl Strategy for CLora {
     }
     fn replay(&self) -> bool {
         self.0.replay
+    }
+    /// Every C-LoRA run of a setting and seed trains its first stage the same: the whole model
+    /// with the adapters at zero, before any memory or anchor exists, whatever `[clora]` says
+    /// (`lambda` and `replay` act from the second stage, and the I/O layers train in the first
+    /// either way). Its own key, not PerAct's: the checkpoint holds the adapters too.
+    fn first_stage(&self) -> Option<String> {
+        Some(FIRST_STAGE.into())
     }
     /// The first stage trains the model without the adapters (they are zero, and would only be
     /// folded into the anchor); later stages the adapters (never the anchors) and, with `io`, the

@@ -205,7 +205,8 @@ pub trait Strategy: Send + Sync {
     /// the same key give that stage the same bits, so one can take it from the other
     /// (`experiment::share`; `tests/sweep.rs` checks every key on the tiny model). `None`: not
     /// shared. FT, ER, LwF, iCaRL, PODNet and M2Distill all train it as PerAct does (no memory and
-    /// no previous model exist yet, and nothing else is added), so they share one key.
+    /// no previous model exist yet, and nothing else is added), so they share one key; C-LoRA's
+    /// runs share one of their own, NBAgent's one per SEP and SSR options.
     fn first_stage(&self) -> Option<String> {
         None
     }
