@@ -379,7 +379,8 @@ mod tests {
     }
 
     /// The methods that share a first stage: the six without a first-stage difference from
-    /// PerAct under one key, NBAgent's SRD and memory variants under the shipped run's.
+    /// PerAct under one key, C-LoRA's runs under one of their own, NBAgent's SRD and memory
+    /// variants under the shipped run's.
     #[test]
     fn six_methods_share_their_first_stage_and_nbagent_its_own() {
         let s = preset("kitchen-5-1");
@@ -395,7 +396,17 @@ mod tests {
             .map(|m| m.name)
             .collect();
         assert_eq!(names, ["ft", "er", "lwf", "icarl", "podnet", "m2distill"]);
-        assert!(sharers(&s).contains("ft, er, lwf, icarl, podnet, m2distill, nbagent"), "{}", sharers(&s));
+        assert!(sharers(&s).contains("ft, er, lwf, icarl, podnet, clora, m2distill, nbagent"), "{}", sharers(&s));
+        // C-LoRA: one key of its own, whatever its options (they act from the second stage)
+        let mut clora = s.clone();
+        clora.method = "clora".into();
+        assert_eq!(key(&clora).as_deref(), Some(crate::strategy::clora::FIRST_STAGE));
+        for toml in ["lambda = 0.0", "io = false", "replay = false"] {
+            let mut t = clora.clone();
+            t.options.insert("clora".into(), toml::from_str(toml).unwrap());
+            crate::strategy::check_setting(&mut t, &crate::config::Source(PathBuf::from("x"))).unwrap();
+            assert_eq!(key(&t), key(&clora), "{toml}");
+        }
         // what reaches the first stage beyond the key: not the method, the tables or the memory
         let mut lwf = s.clone();
         lwf.method = "lwf".into();
