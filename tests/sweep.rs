@@ -95,6 +95,17 @@ fn snapshot(dir: &Path) -> BTreeMap<PathBuf, String> {
     out
 }
 
+/// A run that took its first stage (`shared`) against one that trained it (`alone`): the same
+/// files, but for the record of the donor and the stage's checkpoints before its last (the
+/// donor's to keep).
+fn assert_files_of_own_first_stage(shared: &Path, alone: &Path, what: &str) {
+    let mut got = snapshot(shared);
+    let mut want = snapshot(alone);
+    assert!(got.remove(&PathBuf::from("first_stage.json")).is_some(), "{what}: no record of the donor");
+    want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
+    assert_eq!(got, want, "{what}");
+}
+
 fn sha(b: &[u8]) -> u64 {
     // FNV-1a: enough to tell two files apart in a test
     b.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &x| (h ^ x as u64).wrapping_mul(0x0000_0100_0000_01b3))
@@ -310,11 +321,11 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
             let o = train(shared, Some("alone/tiny-sweep-ft-seed0"));
             assert!(text(&o).contains("first stage taken from"), "{}", text(&o));
         }
-        let mut got = snapshot(&dir.join(shared));
-        let mut want = snapshot(&dir.join(alone));
-        assert!(got.remove(&PathBuf::from("first_stage.json")).is_some(), "{shared}");
-        want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
-        assert_eq!(got, want, "{shared}: the files of {alone}");
+        assert_files_of_own_first_stage(
+            &dir.join(shared),
+            &dir.join(alone),
+            &format!("{shared}: the files of {alone}"),
+        );
     }
 
     // a setting whose later stages differ (as kitchen-5-5 beside kitchen-5-1) trains the same first
@@ -332,11 +343,11 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     assert!(o.status.success() && !text(&o).contains("first stage taken"), "{}", text(&o));
     let o = nbagent(&["sweep", "--settings", "later.toml", "--methods", "er", "--runs", "alone"], dir);
     assert!(o.status.success() && text(&o).contains("first stage taken from"), "{}", text(&o));
-    let mut got = snapshot(&dir.join("alone/tiny-later-er-seed0"));
-    let mut want = snapshot(&dir.join("later-alone/tiny-later-er-seed0"));
-    assert!(got.remove(&PathBuf::from("first_stage.json")).is_some());
-    want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
-    assert_eq!(got, want, "tiny-later: the files of the run that trained its own first stage");
+    assert_files_of_own_first_stage(
+        &dir.join("alone/tiny-later-er-seed0"),
+        &dir.join("later-alone/tiny-later-er-seed0"),
+        "tiny-later: the files of the run that trained its own first stage",
+    );
 
     // C-LoRA's runs share a first stage of their own (the model with zero adapters): planned in
     // one sweep, tiny-later's C-LoRA run takes tiny-sweep's and ends with the files of one that
@@ -354,11 +365,11 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
         snapshot(&dir.join("clora-shared/tiny-sweep-clora-seed0")),
         snapshot(&dir.join("clora-alone/tiny-sweep-clora-seed0"))
     );
-    let mut got = snapshot(&dir.join("clora-shared/tiny-later-clora-seed0"));
-    let mut want = snapshot(&dir.join("clora-alone/tiny-later-clora-seed0"));
-    assert!(got.remove(&PathBuf::from("first_stage.json")).is_some());
-    want.retain(|k, _| !k.to_string_lossy().contains("stage0-iter000000") || k.to_string_lossy().contains("0006"));
-    assert_eq!(got, want, "tiny-later C-LoRA: the files of the run that trained its own first stage");
+    assert_files_of_own_first_stage(
+        &dir.join("clora-shared/tiny-later-clora-seed0"),
+        &dir.join("clora-alone/tiny-later-clora-seed0"),
+        "tiny-later C-LoRA: the files of the run that trained its own first stage",
+    );
 
     // a donor whose bits differ (its logged loss changed) is compared and not taken
     let bad = dir.join("tampered/tiny-sweep-er-seed0");
