@@ -38,6 +38,11 @@ skills = ["pick_up_cup", "open_grill"]
 iterations = 7
 "#;
 
+/// This machine's name, as the run lock records it.
+fn host() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").unwrap().trim().to_string()
+}
+
 fn setup(dir: &Path) -> PathBuf {
     let data = dir.join("data");
     let o = nbagent(
@@ -140,6 +145,21 @@ fn a_killed_run_resumes_to_the_same_bits() {
     std::fs::write(&bigger, SETTING.replace("model = \"tiny\"", "model = \"cpu\"")).unwrap();
     let o = train(dir, &bigger, "straight", &["--resume"]);
     assert_eq!(o.status.code(), Some(2));
+    assert_eq!(final_weights(dir, "straight"), before);
+    // a run another live process holds (this test's own pid stands for it) is refused, untouched;
+    // the lock of a process that has ended is taken over
+    let log = std::fs::read(dir.join("straight/train_log.jsonl")).unwrap();
+    let held = serde_json::json!({ "pid": std::process::id(), "host": host(), "start": null });
+    std::fs::write(dir.join("straight/lock"), held.to_string()).unwrap();
+    let o = train(dir, &setting, "straight", &["--resume"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains(&format!("is being trained by process {}", std::process::id())), "{}", text(&o));
+    assert_eq!(std::fs::read(dir.join("straight/train_log.jsonl")).unwrap(), log);
+    let gone = serde_json::json!({ "pid": i32::MAX, "host": host(), "start": null });
+    std::fs::write(dir.join("straight/lock"), gone.to_string()).unwrap();
+    let o = train(dir, &setting, "straight", &["--resume", "--no-eval"]);
+    assert!(text(&o).contains("taken over"), "{}", text(&o));
+    assert!(!dir.join("straight/lock").exists(), "a finished process leaves no lock");
     assert_eq!(final_weights(dir, "straight"), before);
 
     // `eval` naming no run evaluates the most recent one (here "killed") and says which

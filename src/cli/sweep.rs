@@ -362,10 +362,14 @@ fn print_plan(a: &SweepArgs, planned: &[Planned], states: &[State]) {
                 }),
             _ => None,
         };
+        let busy = crate::experiment::lock::holder(&p.dir)
+            .filter(|h| h.alive() != Some(false))
+            .map(|h| format!(", held by {} (its file lock)", h.describe()))
+            .unwrap_or_default();
         let w = work_left(&p.dir, &p.setting, s, from.is_some());
         let from = from.map(|d| format!(", first stage from {d}")).unwrap_or_default();
         println!(
-            "run {}/{n}: {} ({s:?}{other}{from}): {} of {} iterations to train, {} test episodes",
+            "run {}/{n}: {} ({s:?}{other}{busy}{from}): {} of {} iterations to train, {} test episodes",
             k + 1,
             p.dir.display(),
             w.train,

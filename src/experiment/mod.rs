@@ -6,6 +6,7 @@
 //!
 //! Run directory (`--run`, default `runs/<setting>-<method>-seed<seed>`):
 //! - `setting.json`: the setting this run trains (a resume with another one is refused);
+//! - `lock`: the process training it now, while one does (`lock`: a second one is refused);
 //! - `provenance.json`: commit, CPU, SIMD level and threads of each process that trained it;
 //! - `train_log.jsonl`: one line per `log_every` iterations (stage, iteration, loss and its four
 //!   terms, learning rate, gradient norm, it/s);
@@ -17,6 +18,7 @@
 //! the checkpoint holds the weights, LAMB's moments and the skill bank, so `--resume` after a kill
 //! gives the same bits as a run that was never stopped (same thread count and CPU).
 
+pub mod lock;
 pub mod results;
 pub mod share;
 mod stage;

@@ -48,6 +48,8 @@ pub struct Run<'a> {
     pending_start: Option<(usize, u64)>,
     /// Stop the stage's loop at this iteration (a shared first stage's comparison).
     pub pause_at: Option<u64>,
+    /// This process's hold on the run directory, for as long as the run is open.
+    _lock: super::lock::RunLock,
 }
 
 /// The keys in which the run directory's stored setting (read as that run trained it,
@@ -157,10 +159,13 @@ impl<'a> Run<'a> {
         }
         let strategy = for_method(setting)?;
         let root = &opts.run_dir;
-        let latest = check_directory(setting, root, opts.resume)?;
+        check_directory(setting, root, opts.resume)?;
         let provenance = provenance_of(root, opts.resume, opts.threads)?;
+        std::fs::create_dir_all(root).with_context(|| format!("cannot create {}", root.display()))?;
+        let lock = super::lock::RunLock::acquire(root)?;
+        // a process that held the lock may have written the run in the meantime: look again
+        let latest = if opts.resume { checkpoint::latest(root)? } else { check_directory(setting, root, false)? };
         if !opts.resume {
-            std::fs::create_dir_all(root).with_context(|| format!("cannot create {}", root.display()))?;
             crate::util::write_atomic(&root.join("setting.json"), serde_json::to_string_pretty(setting)?.as_bytes())?;
         }
         let enc = TextEncoder::load(&opts.cache, cfg.lang_len)?;
@@ -225,6 +230,7 @@ impl<'a> Run<'a> {
             // a new run, or one killed before its first checkpoint: from zero, and so is its log
             pending_start: Some((0, 0)),
             pause_at: None,
+            _lock: lock,
         };
         if let (true, Some(dir)) = (opts.resume, &latest) {
             run.resume_from(dir)?;
