@@ -95,6 +95,20 @@ fn snapshot(dir: &Path) -> BTreeMap<PathBuf, String> {
     out
 }
 
+/// The sweep of `settings` x `method` twice, into `runs[0]` training every first stage and into
+/// `runs[1]` sharing them: the second takes one first stage from the run planned before it.
+fn sweep_alone_and_shared(dir: &Path, settings: &str, method: &str, runs: [&str; 2]) {
+    for (to, share) in [(runs[0], false), (runs[1], true)] {
+        let mut a = vec!["sweep", "--settings", settings, "--methods", method, "--runs", to];
+        if !share {
+            a.push("--no-share-first-stage");
+        }
+        let o = nbagent(&a, dir);
+        assert!(o.status.success(), "{}", text(&o));
+        assert_eq!(text(&o).matches("first stage taken from").count(), share as usize, "{to}: {}", text(&o));
+    }
+}
+
 /// A run that took its first stage (`shared`) against one that trained it (`alone`): the same
 /// files, but for the record of the donor and the stage's checkpoints before its last (the
 /// donor's to keep).
@@ -295,16 +309,7 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     // FT's (neither reads the memory before the second stage)
     std::fs::write(dir.join("no-srd.toml"), format!("{SETTING}\n[srd]\nlambda = 0.0\n")).unwrap();
     std::fs::write(dir.join("mem2.toml"), SETTING.replace("memory = 1", "memory = 2")).unwrap();
-    for (runs, share) in [("nb-alone", false), ("nb-shared", true)] {
-        let mut a = vec!["sweep", "--settings", "tiny.toml,no-srd.toml", "--methods", "nbagent", "--runs", runs];
-        if !share {
-            a.push("--no-share-first-stage");
-        }
-        let o = nbagent(&a, dir);
-        assert!(o.status.success(), "{}", text(&o));
-        let taken = text(&o).matches("first stage taken from").count();
-        assert_eq!(taken, if runs == "nb-shared" { 1 } else { 0 }, "{}", text(&o));
-    }
+    sweep_alone_and_shared(dir, "tiny.toml,no-srd.toml", "nbagent", ["nb-alone", "nb-shared"]);
     for (alone, shared) in [
         ("nb-alone/tiny-sweep-nbagent-no-srd-seed0", "nb-shared/tiny-sweep-nbagent-no-srd-seed0"),
         ("mem2-alone", "mem2-shared"),
@@ -352,15 +357,7 @@ fn a_shared_first_stage_gives_the_files_of_one_trained_again() {
     // C-LoRA's runs share a first stage of their own (the model with zero adapters): planned in
     // one sweep, tiny-later's C-LoRA run takes tiny-sweep's and ends with the files of one that
     // trained it itself
-    for (runs, share) in [("clora-alone", false), ("clora-shared", true)] {
-        let mut a = vec!["sweep", "--settings", "tiny.toml,later.toml", "--methods", "clora", "--runs", runs];
-        if !share {
-            a.push("--no-share-first-stage");
-        }
-        let o = nbagent(&a, dir);
-        assert!(o.status.success(), "{}", text(&o));
-        assert_eq!(text(&o).matches("first stage taken from").count(), share as usize, "{}", text(&o));
-    }
+    sweep_alone_and_shared(dir, "tiny.toml,later.toml", "clora", ["clora-alone", "clora-shared"]);
     assert_eq!(
         snapshot(&dir.join("clora-shared/tiny-sweep-clora-seed0")),
         snapshot(&dir.join("clora-alone/tiny-sweep-clora-seed0"))
