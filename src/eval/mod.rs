@@ -6,6 +6,7 @@
 //! at a refused action. After the last action the scene settles as in the demos. Episodes run
 //! side by side on `threads` workers.
 
+mod curves;
 pub mod film;
 pub mod metrics;
 pub mod paired;

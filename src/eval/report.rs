@@ -278,10 +278,10 @@ const PAPER_METRICS: std::ops::Range<usize> = 0..5;
 const TRANSFER_METRICS: std::ops::Range<usize> = 5..9;
 
 /// The runs of one method on one setting (and task order): its seeds.
-struct Group<'a> {
-    setting: String,
-    method: String,
-    runs: Vec<&'a Results>,
+pub(super) struct Group<'a> {
+    pub(super) setting: String,
+    pub(super) method: String,
+    pub(super) runs: Vec<&'a Results>,
 }
 
 impl Group<'_> {
@@ -307,24 +307,11 @@ pub fn report_figures(runs: &[Results], out: &Path) -> Result<Vec<std::path::Pat
     let mut written = Vec::new();
     for s in &gs.settings {
         let groups: Vec<&Group> = gs.groups.iter().filter(|g| &g.setting == s).collect();
-        let per_stage = |g: &Group, f: &dyn Fn(&Results, usize) -> Option<f64>| -> Series {
-            let stages = g.runs.iter().map(|r| r.metrics.all_per_stage.len()).max().unwrap_or(0);
-            let points = (0..stages)
-                .map(|m| {
-                    let v: Option<Vec<f64>> = g.runs.iter().map(|r| f(r, m)).collect();
-                    v.and_then(|v| Estimate::of(&v))
-                })
-                .collect();
-            Series { label: format!("{} (n={})", g.method, g.runs.len()), points }
+        let per_stage = |g: &Group, f: &super::curves::PerStage| -> Series {
+            Series { label: format!("{} (n={})", g.method, g.runs.len()), points: g.per_stage(f) }
         };
-        let all: Vec<Series> = groups
-            .iter()
-            .map(|g| per_stage(g, &|r, m| r.metrics.all_per_stage.get(m).copied().filter(|v| v.is_finite())))
-            .collect();
-        let forg: Vec<Series> = groups
-            .iter()
-            .map(|g| per_stage(g, &|r, m| r.metrics.forgetting_per_stage.get(m).copied().flatten()))
-            .collect();
+        let all: Vec<Series> = groups.iter().map(|g| per_stage(g, &super::curves::all_after)).collect();
+        let forg: Vec<Series> = groups.iter().map(|g| per_stage(g, &super::curves::forgetting_after)).collect();
         let band = "band: 95% t-interval over seeds";
         let stages = StagesFigure {
             title: format!("{s}: after each stage ({band})"),
@@ -355,10 +342,10 @@ pub fn report_figures(runs: &[Results], out: &Path) -> Result<Vec<std::path::Pat
 }
 
 /// The finished runs grouped by setting (and task order) and method, in the tables' order.
-struct Groups<'a> {
-    settings: Vec<String>,
+pub(super) struct Groups<'a> {
+    pub(super) settings: Vec<String>,
     methods: Vec<String>,
-    groups: Vec<Group<'a>>,
+    pub(super) groups: Vec<Group<'a>>,
 }
 
 impl<'a> Groups<'a> {
@@ -690,9 +677,9 @@ fn runs_csv(runs: &[Results]) -> String {
 /// The comparison over runs, as `nbagent report` prints it: per method and setting the mean
 /// and 95% t-interval over seeds of Base / Novel / All / Avg / For (the paper's metrics) and of
 /// FWT / NBT / AUC / BWT, the paired difference against `against` (e.g. "er") where given, which
-/// commit, CPU and SIMD level computed the runs, the compute table and the per-skill means.
-/// Unfinished runs are listed and left out of the means. Returns the markdown and a CSV of one
-/// row per run.
+/// commit, CPU and SIMD level computed the runs, the compute table, All and forgetting after each
+/// stage, the stage losses and the per-skill means. Unfinished runs are listed and left out of
+/// the means. Returns the markdown and a CSV of one row per run.
 pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
     let (done, unfinished): (Vec<&Results>, Vec<&Results>) = runs.iter().partition(|r| r.finished());
     let gs = Groups::of(&done);
@@ -718,6 +705,7 @@ pub fn comparison(runs: &[Results], against: Option<&str>) -> (String, String) {
     md.push_str(&provenance_note(runs));
     let done_owned: Vec<Results> = done.iter().map(|r| (*r).clone()).collect();
     md.push_str(&compute_table(&done_owned));
+    gs.curves(&mut md);
     gs.losses(&mut md);
     gs.per_skill(&mut md);
     (md, runs_csv(runs))
