@@ -160,11 +160,11 @@ impl<'a> Run<'a> {
         let strategy = for_method(setting)?;
         let root = &opts.run_dir;
         check_directory(setting, root, opts.resume)?;
-        let provenance = provenance_of(root, opts.resume, opts.threads)?;
         std::fs::create_dir_all(root).with_context(|| format!("cannot create {}", root.display()))?;
         let lock = super::lock::RunLock::acquire(root)?;
-        // a process that held the lock may have written the run in the meantime: look again
+        // a process that held the lock may have written the run in the meantime: read it now
         let latest = if opts.resume { checkpoint::latest(root)? } else { check_directory(setting, root, false)? };
+        let provenance = provenance_of(root, opts.resume, opts.threads)?;
         if !opts.resume {
             crate::util::write_atomic(&root.join("setting.json"), serde_json::to_string_pretty(setting)?.as_bytes())?;
         }
