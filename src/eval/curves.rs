@@ -2,6 +2,7 @@
 //! forgetting-rate figure): All over the skills learned so far and forgetting after each stage,
 //! per method the mean over its finished seeds with the 95% t-interval, as a table.
 
+use super::plots::Series;
 use super::report::{Group, Groups, Results};
 use super::stats::Estimate;
 
@@ -28,6 +29,13 @@ impl Group<'_> {
                 v.and_then(|v| Estimate::of(&v))
             })
             .collect()
+    }
+
+    /// The group's two lines of the stages figure: All and forgetting after each stage.
+    pub(super) fn stage_series(&self) -> (Series, Series) {
+        let label = format!("{} (n={})", self.method, self.runs.len());
+        let all = Series { label: label.clone(), points: self.per_stage(&all_after) };
+        (all, Series { label, points: self.per_stage(&forgetting_after) })
     }
 }
 

@@ -307,11 +307,7 @@ pub fn report_figures(runs: &[Results], out: &Path) -> Result<Vec<std::path::Pat
     let mut written = Vec::new();
     for s in &gs.settings {
         let groups: Vec<&Group> = gs.groups.iter().filter(|g| &g.setting == s).collect();
-        let per_stage = |g: &Group, f: &super::curves::PerStage| -> Series {
-            Series { label: format!("{} (n={})", g.method, g.runs.len()), points: g.per_stage(f) }
-        };
-        let all: Vec<Series> = groups.iter().map(|g| per_stage(g, &super::curves::all_after)).collect();
-        let forg: Vec<Series> = groups.iter().map(|g| per_stage(g, &super::curves::forgetting_after)).collect();
+        let (all, forg): (Vec<Series>, Vec<Series>) = groups.iter().map(|g| g.stage_series()).unzip();
         let band = "band: 95% t-interval over seeds";
         let stages = StagesFigure {
             title: format!("{s}: after each stage ({band})"),
